@@ -1,0 +1,56 @@
+"""``shipsync``: the command-line front door. Each subcommand lives in its own module.
+
+A subcommand module exposes ``add_arguments(parser)`` and ``run(args) -> int``; it is imported only when
+its command is used, so ``shipsync --help`` stays fast and a missing optional dependency only affects
+the command that needs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from shared.errors import UserError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("services.sim", "run a scenario in one process, as fast as it goes"),
+    "up": ("services.up", "start every service as its own process over Zenoh"),
+    "info": ("services.logtools", "summarize an MCAP recording"),
+    "recover": ("services.logtools", "salvage an MCAP file whose writer was killed"),
+    "replay": ("services.replay", "republish a recording on the bus, or re-run services against it"),
+    "view": ("viewer.view", "show a recording in Rerun"),
+}
+
+
+CliError = UserError  # commands raise this (or a subclass, such as ScenarioError) for user errors
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Build only the parser for the command asked for, so one broken command cannot break the others.
+    if argv and argv[0] in COMMANDS:
+        module, help_text = COMMANDS[argv[0]]
+        parser = argparse.ArgumentParser(prog=f"shipsync {argv[0]}", description=help_text)
+        mod = importlib.import_module(module)
+        getattr(mod, f"add_{argv[0]}_arguments", getattr(mod, "add_arguments", None))(parser)
+        args = parser.parse_args(argv[1:])
+        runner = getattr(mod, f"run_{argv[0]}", getattr(mod, "run", None))
+    else:
+        parser = argparse.ArgumentParser(prog="shipsync", description=__doc__.splitlines()[0])
+        sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+        for name, (_, help_text) in COMMANDS.items():
+            sub.add_parser(name, help=help_text, add_help=False)
+        parser.parse_args(argv)
+        return 2
+    try:
+        return int(runner(args) or 0)
+    except CliError as exc:
+        print(f"shipsync {argv[0]}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,390 @@
+"""The bus contract: key expressions, message types and their wire schemas, in one place.
+
+Every message is a small slotted dataclass in the core (cheap to build in the hot loop) and a protobuf
+message on the wire (so that independent MCAP readers decode it from the registered descriptor set).
+Floats are float64 end to end, which is what lets a lockstep run over Zenoh equal an in-process run
+bit for bit.
+
+Key expressions live under ``shipsync/{run_id}/``; see :func:`key` and ``docs/DESIGN.md``.
+
+Frames: earth-fixed NED (x north, y east, ψ from north, clockwise seen from above), body-fixed
+(surge, sway, yaw). Units SI, angles in radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from enum import IntEnum
+from functools import cache
+from typing import Any, ClassVar
+
+Vec3 = tuple[float, float, float]
+ZERO3: Vec3 = (0.0, 0.0, 0.0)
+
+SHIPS: tuple[str, ...] = ("main", "supply")
+PREFIX = "shipsync"
+PROTO_PACKAGE = "shipsync"
+
+
+class ContractError(ValueError):
+    """A payload that does not decode into the message type its key promises."""
+
+
+class ModeKind(IntEnum):
+    SYNCHRONIZED = 0
+    DEGRADED = 1
+    BREAKAWAY = 2
+
+
+# --------------------------------------------------------------------------------------------
+# key expressions
+# --------------------------------------------------------------------------------------------
+
+def root(run_id: str) -> str:
+    """``shipsync/{run_id}``: everything a run publishes lives below it."""
+    if not run_id or any(c in run_id for c in "/*$?#"):
+        raise ContractError(f"run id {run_id!r}: must be non-empty and contain none of / * $ ? #")
+    return f"{PREFIX}/{run_id}"
+
+
+def key(run_id: str, suffix: str) -> str:
+    """Full key expression for a suffix such as ``state/main``."""
+    return f"{root(run_id)}/{suffix}"
+
+
+def suffix_of(run_id: str, full_key: str) -> str:
+    """Inverse of :func:`key`."""
+    r = root(run_id) + "/"
+    if not full_key.startswith(r):
+        raise ContractError(f"key {full_key!r} is not under {r!r}")
+    return full_key[len(r):]
+
+
+STATE = "state/{ship}"
+POSE = "pose/{ship}"
+MEAS = "meas/{ship}"
+EST = "est"
+CMD = "cmd/{ship}"
+MODE = "mode"
+HEALTH = "health/{service}"
+TICK = "clock/tick"
+ACK = "clock/ack/{service}"
+FAULTS = "faults"
+ALIVE = "alive/{service}"
+
+SERVICES: tuple[str, ...] = (
+    "plant-main", "plant-supply", "sensor-main", "sensor-supply",
+    "observer", "controller", "helm", "clock", "logger", "viewer",
+)
+# services stepped by the lockstep clock (the others only listen)
+STEPPED: tuple[str, ...] = (
+    "plant-main", "plant-supply", "sensor-main", "sensor-supply", "observer", "controller", "helm",
+)
+
+
+# --------------------------------------------------------------------------------------------
+# messages
+# --------------------------------------------------------------------------------------------
+
+@dataclass(slots=True)
+class ShipState:
+    """True state of one ship from its plant: η = [x, y, ψ], ν = [u, v, r], applied body τ."""
+    stamp: float
+    source: str
+    seq: int
+    ship: str
+    eta: Vec3
+    nu: Vec3
+    tau: Vec3 = ZERO3
+    tau_env: Vec3 = ZERO3
+    origin_ns: int = 0  # wall time of the measurement behind the applied τ (latency probe)
+    KIND: ClassVar[str] = "ShipState"
+
+
+@dataclass(slots=True)
+class Measurement:
+    """Noisy position/heading measurement of one ship; ``stamp`` is when the state was sampled."""
+    stamp: float
+    source: str
+    seq: int
+    ship: str
+    eta: Vec3
+    origin_ns: int = 0  # wall clock when taken
+    KIND: ClassVar[str] = "Measurement"
+
+
+@dataclass(slots=True)
+class Estimate:
+    """Observer output: (7)–(11) estimates plus the measured quantities they were built from."""
+    stamp: float
+    source: str
+    seq: int
+    e: Vec3                 # measured synchronization error η_s − η_station, ψ wrapped
+    eta_s: Vec3             # measured supply ship pose
+    e_hat: Vec3
+    e_dot_hat: Vec3
+    eta_s_hat: Vec3
+    eta_s_dot_hat: Vec3
+    eta_m_hat: Vec3         # estimated station (virtual target) pose
+    eta_m_dot_hat: Vec3
+    eta_m_ddot_hat: Vec3
+    corrected: bool = True  # False: predicted without fresh measurements
+    meas_age_s: float = 0.0
+    origin_ns: int = 0
+    KIND: ClassVar[str] = "Estimate"
+
+
+@dataclass(slots=True)
+class Command:
+    """Thrust command in the body frame: as the law asked (``tau_cmd``) and after saturation (``tau``)."""
+    stamp: float
+    source: str
+    seq: int
+    ship: str
+    tau_cmd: Vec3
+    tau: Vec3
+    origin_ns: int = 0
+    KIND: ClassVar[str] = "Command"
+
+
+@dataclass(slots=True)
+class Mode:
+    stamp: float
+    source: str
+    seq: int
+    mode: int  # ModeKind
+    reason: str = ""
+    KIND: ClassVar[str] = "Mode"
+
+
+@dataclass(slots=True)
+class Health:
+    stamp: float
+    source: str
+    seq: int
+    service: str
+    rate_hz: float = 0.0
+    jitter_p50_ms: float = 0.0
+    jitter_p99_ms: float = 0.0
+    jitter_max_ms: float = 0.0
+    overruns: int = 0
+    stale_inputs: int = 0
+    received: int = 0
+    rejected: int = 0
+    published: int = 0
+    latency_p50_ms: float = 0.0
+    latency_p99_ms: float = 0.0
+    detail: str = ""
+    KIND: ClassVar[str] = "Health"
+
+
+@dataclass(slots=True)
+class KeySeq:
+    key: str   # suffix below the run root
+    seq: int
+
+
+@dataclass(slots=True)
+class Tick:
+    """Lockstep tick k; ``expect`` lists the (key, seq) put during tick k−1 that must arrive first."""
+    stamp: float
+    source: str
+    seq: int
+    k: int
+    expect: list[KeySeq] = field(default_factory=list)
+    stop: bool = False
+    KIND: ClassVar[str] = "Tick"
+
+
+@dataclass(slots=True)
+class Ack:
+    stamp: float
+    source: str
+    seq: int
+    k: int
+    service: str
+    puts: list[KeySeq] = field(default_factory=list)
+    KIND: ClassVar[str] = "Ack"
+
+
+@dataclass(slots=True)
+class FaultEvent:
+    stamp: float
+    source: str
+    seq: int
+    key: str
+    kind: str
+    detail: str = ""
+    KIND: ClassVar[str] = "FaultEvent"
+
+
+MESSAGES: dict[str, type] = {
+    c.KIND: c for c in (ShipState, Measurement, Estimate, Command, Mode, Health, Tick, Ack, FaultEvent)
+}
+POSE_KIND = "foxglove.PoseInFrame"
+
+
+def kind_for_suffix(suffix: str) -> str:
+    """Which message type a key suffix carries (the one table of the contract)."""
+    head = suffix.split("/", 1)[0]
+    table = {
+        "state": "ShipState", "pose": POSE_KIND, "meas": "Measurement", "est": "Estimate",
+        "cmd": "Command", "mode": "Mode", "health": "Health", "faults": "FaultEvent",
+    }
+    if head == "clock":
+        return "Tick" if suffix == TICK else "Ack"
+    try:
+        return table[head]
+    except KeyError:
+        raise ContractError(f"key suffix {suffix!r} is not part of the bus contract") from None
+
+
+# --------------------------------------------------------------------------------------------
+# protobuf schemas, built from the dataclasses so there is a single source of truth
+# --------------------------------------------------------------------------------------------
+
+
+
+def _field_kind(annotation: str) -> str:
+    return {
+        "float": "double", "int": "int64", "str": "string", "bool": "bool",
+        "Vec3": "Dof3", "list[KeySeq]": "KeySeq[]",
+    }[annotation]
+
+
+@cache
+def _pool() -> Any:
+    from google.protobuf import descriptor_pb2, descriptor_pool
+
+    F = descriptor_pb2.FieldDescriptorProto
+    scalar_types = {
+        "double": F.TYPE_DOUBLE, "int64": F.TYPE_INT64, "string": F.TYPE_STRING, "bool": F.TYPE_BOOL,
+    }
+    fdp = descriptor_pb2.FileDescriptorProto(name="shipsync.proto", package=PROTO_PACKAGE, syntax="proto3")
+
+    def add(name: str, spec: list[tuple[str, str]]) -> None:
+        m = fdp.message_type.add(name=name)
+        for number, (fname, kind) in enumerate(spec, start=1):
+            f = m.field.add(name=fname, number=number)
+            if kind == "Dof3":
+                f.type, f.type_name, f.label = F.TYPE_MESSAGE, f".{PROTO_PACKAGE}.Dof3", F.LABEL_OPTIONAL
+            elif kind == "KeySeq[]":
+                f.type, f.type_name, f.label = F.TYPE_MESSAGE, f".{PROTO_PACKAGE}.KeySeq", F.LABEL_REPEATED
+            else:
+                f.type, f.label = scalar_types[kind], F.LABEL_OPTIONAL
+
+    add("Dof3", [("x", "double"), ("y", "double"), ("yaw", "double")])
+    add("KeySeq", [("key", "string"), ("seq", "int64")])
+    for kind, cls in MESSAGES.items():
+        add(kind, [(f.name, _field_kind(str(f.type))) for f in fields(cls)])
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return pool, fdp
+
+
+@cache
+def proto_class(kind: str) -> Any:
+    """The generated protobuf class for a message kind (``ShipState``, … or ``foxglove.PoseInFrame``)."""
+    if kind == POSE_KIND:
+        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+        return PoseInFrame
+    from google.protobuf import message_factory
+
+    pool, _ = _pool()
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PROTO_PACKAGE}.{kind}"))
+
+
+@cache
+def descriptor_set(kind: str) -> bytes:
+    """Serialized ``FileDescriptorSet`` for a kind: the MCAP schema data (encoding ``protobuf``)."""
+    from google.protobuf import descriptor_pb2
+
+    cls = proto_class(kind)
+    fds = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def visit(fd: Any) -> None:
+        if fd.name in seen:
+            return
+        seen.add(fd.name)
+        for dep in fd.dependencies:
+            visit(dep)
+        p = fds.file.add()
+        fd.CopyToProto(p)
+
+    visit(cls.DESCRIPTOR.file)
+    return fds.SerializeToString()
+
+
+def schema_name(kind: str) -> str:
+    return kind if kind == POSE_KIND else f"{PROTO_PACKAGE}.{kind}"
+
+
+def encode(msg: Any) -> bytes:
+    """Dataclass message → protobuf bytes."""
+    cls = proto_class(msg.KIND)
+    p = cls()
+    for f in fields(msg):
+        v = getattr(msg, f.name)
+        if isinstance(v, tuple):
+            sub = getattr(p, f.name)
+            sub.x, sub.y, sub.yaw = v
+        elif isinstance(v, list):
+            rep = getattr(p, f.name)
+            for item in v:
+                rep.add(key=item.key, seq=item.seq)
+        else:
+            setattr(p, f.name, v)
+    return p.SerializeToString()
+
+
+def decode(kind: str, payload: bytes) -> Any:
+    """Protobuf bytes → dataclass message. Raises :class:`ContractError` naming what is wrong."""
+    cls = proto_class(kind)
+    p = cls()
+    try:
+        p.ParseFromString(bytes(payload))
+    except Exception as exc:  # protobuf raises DecodeError and, on some inputs, other errors
+        raise ContractError(f"{kind}: payload of {len(payload)} bytes does not decode: {exc}") from None
+    if kind == POSE_KIND:
+        return p
+    dc = MESSAGES[kind]
+    kwargs: dict[str, Any] = {}
+    for f in fields(dc):
+        v = getattr(p, f.name)
+        t = str(f.type)
+        if t == "Vec3":
+            kwargs[f.name] = (v.x, v.y, v.yaw)
+        elif t == "list[KeySeq]":
+            kwargs[f.name] = [KeySeq(i.key, i.seq) for i in v]
+        else:
+            kwargs[f.name] = v
+    return dc(**kwargs)
+
+
+def pose_of(state: ShipState) -> Any:
+    """``foxglove.PoseInFrame`` for a ship state: position (x, y, 0), yaw ψ about z, frame ``world``."""
+    cls = proto_class(POSE_KIND)
+    p = cls()
+    sec = math.floor(state.stamp)
+    p.timestamp.seconds = int(sec)
+    p.timestamp.nanos = min(round((state.stamp - sec) * 1e9), 999_999_999)
+    p.frame_id = "world"
+    p.pose.position.x, p.pose.position.y, p.pose.position.z = state.eta[0], state.eta[1], 0.0
+    half = 0.5 * state.eta[2]
+    p.pose.orientation.x, p.pose.orientation.y = 0.0, 0.0
+    p.pose.orientation.z, p.pose.orientation.w = math.sin(half), math.cos(half)
+    return p
+
+
+def finite(msg: Any) -> bool:
+    """True when every float in a message is finite (NaN/inf are rejected at the bus edge)."""
+    for f in fields(msg):
+        v = getattr(msg, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            return False
+        if isinstance(v, tuple) and not all(math.isfinite(c) for c in v):
+            return False
+    return True

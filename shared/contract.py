@@ -14,6 +14,7 @@ Frames: earth-fixed NED (x north, y east, ψ from north, clockwise seen from abo
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from functools import cache
@@ -99,6 +100,7 @@ class ShipState:
     tau: Vec3 = ZERO3
     tau_env: Vec3 = ZERO3
     origin_ns: int = 0  # wall time of the measurement behind the applied τ (latency probe)
+    nu_dot: Vec3 = ZERO3  # body acceleration at the end of the step (only law (2) uses it)
     KIND: ClassVar[str] = "ShipState"
 
 
@@ -219,6 +221,19 @@ class FaultEvent:
     KIND: ClassVar[str] = "FaultEvent"
 
 
+@dataclass(slots=True)
+class PoseMsg:
+    """A ship pose for ``pose/{ship}``, encoded as ``foxglove.PoseInFrame`` (frame ``world``, yaw about z)."""
+    stamp: float
+    x: float
+    y: float
+    yaw: float
+    KIND: ClassVar[str] = "foxglove.PoseInFrame"
+
+    def SerializeToString(self) -> bytes:  # protobuf-message look-alike, for code that expects one
+        return encode(self)
+
+
 MESSAGES: dict[str, type] = {
     c.KIND: c for c in (ShipState, Measurement, Estimate, Command, Mode, Health, Tick, Ack, FaultEvent)
 }
@@ -322,8 +337,34 @@ def schema_name(kind: str) -> str:
     return kind if kind == POSE_KIND else f"{PROTO_PACKAGE}.{kind}"
 
 
+_POS = struct.Struct("<BBBdBdBd").pack
+_QUAT = struct.Struct("<BBBdBdBdBd").pack
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _encode_pose(p: PoseMsg) -> bytes:
+    """``foxglove.PoseInFrame`` by hand: it is on the hot path twice a tick, and the upb message build
+    costs ~9 µs; the bytes decode identically (tests compare with :func:`pose_of_values`)."""
+    sec = math.floor(p.stamp)
+    ts = b"\x08" + _varint(int(sec)) + b"\x10" + _varint(min(round((p.stamp - sec) * 1e9), 999_999_999))
+    half = 0.5 * p.yaw
+    pose = (_POS(0x0A, 27, 0x09, p.x, 0x11, p.y, 0x19, 0.0)
+            + _QUAT(0x12, 36, 0x09, 0.0, 0x11, 0.0, 0x19, math.sin(half), 0x21, math.cos(half)))
+    return b"\x0a" + bytes((len(ts),)) + ts + b"\x12\x05world\x1a" + bytes((len(pose),)) + pose
+
+
 def encode(msg: Any) -> bytes:
     """Dataclass message → protobuf bytes."""
+    if msg.KIND == POSE_KIND:
+        return _encode_pose(msg)
     cls = proto_class(msg.KIND)
     p = cls()
     for f in fields(msg):
@@ -364,16 +405,25 @@ def decode(kind: str, payload: bytes) -> Any:
     return dc(**kwargs)
 
 
+def pose_msg(state: ShipState) -> PoseMsg:
+    """The pose to publish on ``pose/{ship}`` for a ship state."""
+    return PoseMsg(state.stamp, state.eta[0], state.eta[1], state.eta[2])
+
+
 def pose_of(state: ShipState) -> Any:
-    """``foxglove.PoseInFrame`` for a ship state: position (x, y, 0), yaw ψ about z, frame ``world``."""
+    """``foxglove.PoseInFrame`` protobuf message for a ship state (position (x, y, 0), yaw ψ about z)."""
+    return pose_of_values(state.stamp, state.eta[0], state.eta[1], state.eta[2])
+
+
+def pose_of_values(stamp: float, x: float, y: float, yaw: float) -> Any:
     cls = proto_class(POSE_KIND)
     p = cls()
-    sec = math.floor(state.stamp)
+    sec = math.floor(stamp)
     p.timestamp.seconds = int(sec)
-    p.timestamp.nanos = min(round((state.stamp - sec) * 1e9), 999_999_999)
+    p.timestamp.nanos = min(round((stamp - sec) * 1e9), 999_999_999)
     p.frame_id = "world"
-    p.pose.position.x, p.pose.position.y, p.pose.position.z = state.eta[0], state.eta[1], 0.0
-    half = 0.5 * state.eta[2]
+    p.pose.position.x, p.pose.position.y, p.pose.position.z = x, y, 0.0
+    half = 0.5 * yaw
     p.pose.orientation.x, p.pose.orientation.y = 0.0, 0.0
     p.pose.orientation.z, p.pose.orientation.w = math.sin(half), math.cos(half)
     return p

@@ -1,0 +1,134 @@
+"""The main ship's own helm: a planned motion (reference model) and the DP/autopilot that tracks it.
+
+Reference model, integrated once at scenario load on the tick grid (so every process that needs the
+plan computes the very same numbers): speed :math:`\\dot U_d = \\mathrm{sat}_{a}((U_c - U_d)/T_U)`,
+heading :math:`\\ddot\\psi_d = \\omega_t^2\\,(\\psi_c - \\psi_d) - 2\\omega_t\\dot\\psi_d` with
+:math:`|\\dot\\psi_d| \\le r_{max}`, and :math:`\\dot x_d = U_d\\cos\\psi_d`, :math:`\\dot y_d = U_d\\sin\\psi_d`.
+Speed 0 holds position at wherever the reference stopped (station-keeping).
+
+The helm has two modes, as a real bridge does, on the main ship's own model and own state (never seen
+by the supply ship):
+
+- under way (planned speed above ``dp_speed``): an autopilot, speed and heading control only,
+  :math:`X = m_{11}\\dot u_d + d_{11}u_d - k_u(u - u_d)`,
+  :math:`N = m_{33}\\dot r_d + d_{33}r_d - K_p\\tilde\\psi - K_d\\tilde r - K_i\\int\\tilde\\psi`, Y = 0,
+  so a current sets the ship off its planned track, as it does at sea;
+- station-keeping: DP, feedforward PID in the earth frame,
+  :math:`\\tau_\\eta = M_\\eta\\ddot\\eta_d + C_\\eta(\\eta,\\dot\\eta)\\dot\\eta_d + D_\\eta\\dot\\eta_d
+  - K_d\\dot{\\tilde\\eta} - K_p\\tilde\\eta - K_i\\int\\tilde\\eta`, holding where the plan stopped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from shared.plant import saturate
+from shared.scenario import PlanPoint
+from shared.vessel import Vec3, Vessel, rot_t, wrap
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """Planned motion sampled on the tick grid: η_d, η̇_d, η̈_d per tick."""
+
+    dt: float
+    eta: tuple[Vec3, ...]
+    eta_dot: tuple[Vec3, ...]
+    eta_ddot: tuple[Vec3, ...]
+
+    def at(self, t: float) -> tuple[Vec3, Vec3, Vec3]:
+        k = min(max(round(t / self.dt), 0), len(self.eta) - 1)
+        return self.eta[k], self.eta_dot[k], self.eta_ddot[k]
+
+
+def plan_reference(plan: tuple[PlanPoint, ...], eta0: Vec3, dt: float, steps: int, *,
+                   T_U: float = 60.0, a_max: float = 0.02, r_max: float = math.radians(0.5),
+                   omega_t: float = 0.05, U0: float = 0.0) -> Reference:
+    """Integrate the reference model over ``steps`` ticks (Euler on the tick grid, deterministic)."""
+    x, y, psi = eta0
+    U, r = U0, 0.0
+    i = 0
+    etas, vels, accs = [], [], []
+    for k in range(steps + 1):
+        t = k * dt
+        while i + 1 < len(plan) and plan[i + 1].t <= t:
+            i += 1
+        Uc, psic = plan[i].speed, plan[i].heading
+        Udot = min(max((Uc - U) / T_U, -a_max), a_max)
+        rdot = omega_t**2 * wrap(psic - psi) - 2.0 * omega_t * r
+        c, s = math.cos(psi), math.sin(psi)
+        etas.append((x, y, psi))
+        vels.append((U * c, U * s, r))
+        accs.append((Udot * c - U * r * s, Udot * s + U * r * c, rdot))
+        x += dt * U * c
+        y += dt * U * s
+        psi += dt * r
+        U = max(U + dt * Udot, 0.0)
+        r = min(max(r + dt * rdot, -r_max), r_max)
+    return Reference(dt, tuple(etas), tuple(vels), tuple(accs))
+
+
+class Helm:
+    """Main ship autopilot/DP tracking a :class:`Reference` from its own true state."""
+
+    def __init__(self, vessel: Vessel, ref: Reference, omega: float, ki_ratio: float,
+                 saturation: Vec3) -> None:
+        self.vessel, self.ref, self.sat = vessel, ref, saturation
+        Md = vessel.Md
+        self.Kp = tuple(omega**2 * m for m in Md)
+        self.Kd = tuple(2.0 * omega * m for m in Md)
+        self.Ki = tuple(ki_ratio * omega * k for k in self.Kp)
+        self.z: Vec3 = (0.0, 0.0, 0.0)  # integral of the error
+        self.dp = True
+        self.i_max = tuple(s / max(k, 1e-12) for s, k in zip(saturation, self.Ki, strict=True))
+
+    def reset(self, seed: int = 0) -> None:
+        self.z = (0.0, 0.0, 0.0)
+        self.dp = True
+
+    dp_speed = 0.3  # [m/s] below this planned speed the helm holds position (DP)
+
+    def step(self, t: float, eta: Vec3, nu: Vec3, dt: float) -> tuple[Vec3, Vec3]:
+        """Return (τ commanded, τ saturated) in the body frame for the state sampled at time t."""
+        eta_d, eta_d_dot, eta_d_ddot = self.ref.at(t)
+        U_d = math.hypot(eta_d_dot[0], eta_d_dot[1])
+        dp = U_d < self.dp_speed
+        if dp != self.dp:  # bumpless enough: restart the integral at a mode change
+            self.dp, self.z = dp, (0.0, 0.0, 0.0)
+        if not dp:
+            return self._autopilot(eta, nu, eta_d, eta_d_dot, eta_d_ddot, U_d, dt)
+        return self._dp(eta, nu, eta_d, eta_d_dot, eta_d_ddot, dt)
+
+    def _autopilot(self, eta: Vec3, nu: Vec3, eta_d: Vec3, v_d: Vec3, a_d: Vec3, U_d: float,
+                   dt: float) -> tuple[Vec3, Vec3]:
+        M, D = self.vessel.M, self.vessel.D
+        cd, sd = math.cos(eta_d[2]), math.sin(eta_d[2])
+        u_dot_d = a_d[0] * cd + a_d[1] * sd  # along-track acceleration of the plan
+        r_d, r_dot_d = v_d[2], a_d[2]
+        e_psi = wrap(eta[2] - eta_d[2])
+        z = self.z
+        zpsi = min(max(z[2] + dt * e_psi, -self.i_max[2]), self.i_max[2])
+        self.z = (0.0, 0.0, zpsi)
+        X = M[0] * u_dot_d + D[0] * U_d - self.Kd[0] * (nu[0] - U_d)
+        N = M[8] * r_dot_d + D[8] * r_d - self.Kp[2] * e_psi - self.Kd[2] * (nu[2] - r_d) - self.Ki[2] * zpsi
+        tau = (X, 0.0, N)
+        return tau, saturate(tau, self.sat)
+
+    def _dp(self, eta: Vec3, nu: Vec3, eta_d: Vec3, eta_d_dot: Vec3, eta_d_ddot: Vec3,
+            dt: float) -> tuple[Vec3, Vec3]:
+        ve = self.vessel
+        c, s = math.cos(eta[2]), math.sin(eta[2])
+        eta_dot = (c * nu[0] - s * nu[1], s * nu[0] + c * nu[1], nu[2])
+        e = (eta[0] - eta_d[0], eta[1] - eta_d[1], wrap(eta[2] - eta_d[2]))
+        ed = (eta_dot[0] - eta_d_dot[0], eta_dot[1] - eta_d_dot[1], eta_dot[2] - eta_d_dot[2])
+        z = self.z
+        # conditional integration (anti-windup): the integral is clamped to what saturation can hold
+        self.z = tuple(min(max(z[i] + dt * e[i], -self.i_max[i]), self.i_max[i]) for i in range(3))
+        Ma = ve.eta_mul(ve.M, c, s, eta_d_ddot)
+        Cv = ve.C_eta_mul(c, s, eta_dot, eta_d_dot)
+        Dv = ve.eta_mul(ve.D, c, s, eta_d_dot)
+        Kp, Kd, Ki, z = self.Kp, self.Kd, self.Ki, self.z
+        tau_eta = tuple(Ma[i] + Cv[i] + Dv[i] - Kd[i] * ed[i] - Kp[i] * e[i] - Ki[i] * z[i] for i in range(3))
+        tau = rot_t(c, s, tau_eta)  # type: ignore[arg-type]
+        return tau, saturate(tau, self.sat)

@@ -1,0 +1,88 @@
+"""Run metrics from the true states (the same for ``shipsync sim`` and ``shipsync up``).
+
+``state_digest`` is the SHA-256 of both ships' true η and ν as little-endian float64, main then supply,
+at every plant step: two runs with the same digest took the very same trajectory, to the bit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import struct
+from typing import Any
+
+from shared.contract import Estimate, ShipState
+from shared.offset import offset_from
+from shared.scenario import Scenario
+
+_PACK = struct.Struct("<12d").pack
+
+
+class MetricsAccumulator:
+    def __init__(self, sc: Scenario, *, keep_series: bool = False) -> None:
+        self.sc = sc
+        self.offset = offset_from(sc.tables)
+        self.eval_start = sc.tables["evaluation"]["start_s"]
+        self.h = hashlib.sha256()
+        self.steps = 0
+        self.max_xy = 0.0
+        self.sq = 0.0
+        self.n_eval = 0
+        self.min_sep = math.inf
+        self.final_e = (math.nan, math.nan, math.nan)
+        self.last_est: Estimate | None = None
+        self.last_station = (math.nan, math.nan, math.nan)
+        self.keep = keep_series
+        self.series: dict[str, list[Any]] = {k: [] for k in ("t", "eta_m", "eta_s", "e", "obs_err", "tau")}
+
+    def add(self, k: int, main: ShipState, supply: ShipState) -> None:
+        em, es = main.eta, supply.eta
+        self.h.update(_PACK(*em, *main.nu, *es, *supply.nu))
+        self.steps += 1
+        t = main.stamp
+        e = self.offset.error(t, es, em)
+        exy = math.hypot(e[0], e[1])
+        if t >= self.eval_start:
+            self.max_xy = max(self.max_xy, exy)
+            self.sq += exy * exy
+            self.n_eval += 1
+        self.min_sep = min(self.min_sep, math.hypot(es[0] - em[0], es[1] - em[1]))
+        self.final_e = e
+        self.last_station = self.offset.station(t, em)
+        if self.keep:
+            s = self.series
+            s["t"].append(t)
+            s["eta_m"].append(em)
+            s["eta_s"].append(es)
+            s["e"].append(e)
+            s["tau"].append(supply.tau)
+            est = self.last_est
+            st = self.last_station
+            s["obs_err"].append(
+                (math.nan,) * 3 if est is None else
+                (est.eta_m_hat[0] - st[0], est.eta_m_hat[1] - st[1], est.eta_s_hat[0] - es[0]))
+
+    def add_estimate(self, est: Estimate) -> None:
+        self.last_est = est
+
+    def result(self, wall_s: float) -> dict[str, Any]:
+        sc = self.sc
+        duration = (self.steps - 1) * sc.dt if self.steps else 0.0
+        est, st = self.last_est, self.last_station
+        obs = (math.hypot(est.eta_m_hat[0] - st[0], est.eta_m_hat[1] - st[1]) if est is not None
+               else math.nan)
+        return {
+            "scenario": sc.name,
+            "seed": sc.seed,
+            "duration_s": duration,
+            "steps": self.steps,
+            "wall_s": wall_s,
+            "realtime_factor": duration / wall_s if wall_s > 0 else math.inf,
+            "final_error_xy_m": math.hypot(self.final_e[0], self.final_e[1]),
+            "final_error_psi_deg": math.degrees(abs(self.final_e[2])),
+            "max_error_xy_m": self.max_xy,
+            "rms_error_xy_m": math.sqrt(self.sq / self.n_eval) if self.n_eval else math.nan,
+            "min_separation_m": self.min_sep,
+            "final_observer_error_m": obs,
+            "state_digest": self.h.hexdigest(),
+        }

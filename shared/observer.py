@@ -1,0 +1,173 @@
+"""Nonlinear observers (7)–(11): synchronization error, supply ship and main ship estimates.
+
+State :math:`(\\hat e, \\hat{\\dot e}, \\hat\\eta_s, \\hat{\\dot\\eta}_s)`; inputs the measured
+:math:`\\eta_s` and :math:`e = \\eta_s - \\eta_m`, held over a step (zero-order hold) and integrated with
+RK4. With :math:`\\tilde e = e - \\hat e`, :math:`\\tilde\\eta_s = \\eta_s - \\hat\\eta_s` (headings wrapped)
+and :math:`Q = C_s(\\eta_s, \\hat{\\dot\\eta}_s)\\hat{\\dot e} + D_s\\hat{\\dot e} + K_d\\hat{\\dot e}`:
+
+.. math::
+   \\dot{\\hat e} &= \\hat{\\dot e} + L_1\\tilde e \\\\
+   \\dot{\\hat{\\dot e}} &= -M_s^{-1}[Q + K_p\\hat e] + L_2\\tilde e \\\\
+   \\dot{\\hat\\eta}_s &= \\hat{\\dot\\eta}_s + L_1\\tilde\\eta_s \\\\
+   \\dot{\\hat{\\dot\\eta}}_s &= -M_s^{-1}[Q + K_p e] + L_2\\tilde\\eta_s
+
+and the main ship estimates (11), which need no model of the main ship:
+:math:`\\hat\\eta_m = \\hat\\eta_s - \\hat e`, :math:`\\hat{\\dot\\eta}_m = \\hat{\\dot\\eta}_s - \\hat{\\dot e}`,
+:math:`\\hat{\\ddot\\eta}_m = -(M_s^{-1}K_p + L_2)\\tilde e + L_2\\tilde\\eta_s`.
+
+Without fresh measurements (``correct=False``) the observer predicts: L_1 = L_2 = 0 for that step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from shared.control import Gains
+from shared.vessel import Vec3, Vessel, wrap
+
+ZERO: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(slots=True)
+class ObserverState:
+    e_hat: Vec3 = ZERO
+    e_dot_hat: Vec3 = ZERO
+    eta_s_hat: Vec3 = ZERO
+    eta_s_dot_hat: Vec3 = ZERO
+
+
+class SyncObserver:
+    """(7)–(11). Starts with no a priori knowledge: every estimate zero."""
+
+    def __init__(self, vessel: Vessel, gains: Gains) -> None:
+        self.vessel, self.g = vessel, gains
+        self.x = ObserverState()
+        self.eta_m_ddot_hat: Vec3 = ZERO
+
+    def reset(self, seed: int = 0) -> None:
+        self.x = ObserverState()
+        self.eta_m_ddot_hat = ZERO
+
+    def initialize(self, eta_s: Vec3, e: Vec3) -> None:
+        """Start from the first fix (positions known, velocities zero) instead of from zero."""
+        self.x = ObserverState(e_hat=e, eta_s_hat=eta_s)
+
+    def _f(self, c: float, s: float, eta_s: Vec3, e: Vec3, x: tuple[Vec3, Vec3, Vec3, Vec3],
+           correct: bool) -> tuple[Vec3, Vec3, Vec3, Vec3]:
+        ve, g = self.vessel, self.g
+        eh, edh, ph, pdh = x
+        Kp, Kd = g.Kp, g.Kd
+        if correct:
+            et = (e[0] - eh[0], e[1] - eh[1], wrap(e[2] - eh[2]))
+            pt = (eta_s[0] - ph[0], eta_s[1] - ph[1], wrap(eta_s[2] - ph[2]))
+            L1, L2 = g.L1, g.L2
+        else:
+            et = pt = ZERO
+            L1 = L2 = ZERO
+        Ce = ve.C_eta_mul(c, s, pdh, edh)
+        De = ve.eta_mul(ve.D, c, s, edh)
+        Q = (Ce[0] + De[0] + Kd[0] * edh[0], Ce[1] + De[1] + Kd[1] * edh[1], Ce[2] + De[2] + Kd[2] * edh[2])
+        a = ve.eta_mul(ve.Minv, c, s, (Q[0] + Kp[0] * eh[0], Q[1] + Kp[1] * eh[1], Q[2] + Kp[2] * eh[2]))
+        b = ve.eta_mul(ve.Minv, c, s, (Q[0] + Kp[0] * e[0], Q[1] + Kp[1] * e[1], Q[2] + Kp[2] * e[2]))
+        # (7), (8)
+        d_eh = (edh[0] + L1[0] * et[0], edh[1] + L1[1] * et[1], edh[2] + L1[2] * et[2])
+        d_edh = (-a[0] + L2[0] * et[0], -a[1] + L2[1] * et[1], -a[2] + L2[2] * et[2])
+        # (9), (10)
+        d_ph = (pdh[0] + L1[0] * pt[0], pdh[1] + L1[1] * pt[1], pdh[2] + L1[2] * pt[2])
+        d_pdh = (-b[0] + L2[0] * pt[0], -b[1] + L2[1] * pt[1], -b[2] + L2[2] * pt[2])
+        return d_eh, d_edh, d_ph, d_pdh
+
+    def update(self, eta_s: Vec3, e: Vec3, dt: float, correct: bool = True) -> ObserverState:
+        """Advance the observer by dt with η_s and e held; returns the new state."""
+        c, s = math.cos(eta_s[2]), math.sin(eta_s[2])
+        x0 = (self.x.e_hat, self.x.e_dot_hat, self.x.eta_s_hat, self.x.eta_s_dot_hat)
+        f, h = self._f, 0.5 * dt
+        k1 = f(c, s, eta_s, e, x0, correct)
+        k2 = f(c, s, eta_s, e, _add4(x0, h, k1), correct)
+        k3 = f(c, s, eta_s, e, _add4(x0, h, k2), correct)
+        k4 = f(c, s, eta_s, e, _add4(x0, dt, k3), correct)
+        w = dt / 6.0
+        new = tuple(
+            (
+                xi[0] + w * (a[0] + 2.0 * b[0] + 2.0 * cc[0] + d[0]),
+                xi[1] + w * (a[1] + 2.0 * b[1] + 2.0 * cc[1] + d[1]),
+                xi[2] + w * (a[2] + 2.0 * b[2] + 2.0 * cc[2] + d[2]),
+            )
+            for xi, a, b, cc, d in zip(x0, k1, k2, k3, k4, strict=True)
+        )
+        before = self.eta_m_dot_hat
+        self.x = ObserverState(*new)
+        # (11) is d/dt(η̂̇_s − ê̇); its RK4 increment over the step is exact for the held measurement.
+        # Evaluating (11) pointwise at the step's end instead biases it by about L2·V·dt/2 when the
+        # ships move (the held fix falls behind within the step), which shows as a steady lag.
+        after = self.eta_m_dot_hat
+        self.eta_m_ddot_hat = ((after[0] - before[0]) / dt, (after[1] - before[1]) / dt,
+                               (after[2] - before[2]) / dt) if correct else ZERO
+        return self.x
+
+    def main_accel(self, eta_s: Vec3, e: Vec3, correct: bool = True) -> Vec3:
+        """(11): :math:`\\hat{\\ddot\\eta}_m = -(M_s^{-1}K_p + L_2)\\tilde e + L_2\\tilde\\eta_s`."""
+        if not correct:
+            return ZERO
+        ve, g, x = self.vessel, self.g, self.x
+        c, s = math.cos(eta_s[2]), math.sin(eta_s[2])
+        et = (e[0] - x.e_hat[0], e[1] - x.e_hat[1], wrap(e[2] - x.e_hat[2]))
+        pt = (eta_s[0] - x.eta_s_hat[0], eta_s[1] - x.eta_s_hat[1], wrap(eta_s[2] - x.eta_s_hat[2]))
+        mk = ve.eta_mul(ve.Minv, c, s, (g.Kp[0] * et[0], g.Kp[1] * et[1], g.Kp[2] * et[2]))
+        L2 = g.L2
+        return (
+            -mk[0] - L2[0] * et[0] + L2[0] * pt[0],
+            -mk[1] - L2[1] * et[1] + L2[1] * pt[1],
+            -mk[2] - L2[2] * et[2] + L2[2] * pt[2],
+        )
+
+    @property
+    def eta_m_hat(self) -> Vec3:
+        x = self.x
+        return (x.eta_s_hat[0] - x.e_hat[0], x.eta_s_hat[1] - x.e_hat[1], x.eta_s_hat[2] - x.e_hat[2])
+
+    @property
+    def eta_m_dot_hat(self) -> Vec3:
+        x = self.x
+        return (x.eta_s_dot_hat[0] - x.e_dot_hat[0], x.eta_s_dot_hat[1] - x.e_dot_hat[1],
+                x.eta_s_dot_hat[2] - x.e_dot_hat[2])
+
+
+def _add4(x: tuple[Vec3, Vec3, Vec3, Vec3], h: float,
+          k: tuple[Vec3, Vec3, Vec3, Vec3]) -> tuple[Vec3, Vec3, Vec3, Vec3]:
+    return tuple(  # type: ignore[return-value]
+        (a[0] + h * b[0], a[1] + h * b[1], a[2] + h * b[2]) for a, b in zip(x, k, strict=True)
+    )
+
+
+class OwnShipObserver:
+    """Baseline DP observer on the supply ship alone (for the tracking baseline, not from the paper):
+
+    .. math:: \\dot{\\hat\\eta} = \\hat{\\dot\\eta} + L_1\\tilde\\eta,\\quad
+       \\dot{\\hat{\\dot\\eta}} = M_\\eta^{-1}(J\\tau - C_\\eta\\hat{\\dot\\eta}
+       - D_\\eta\\hat{\\dot\\eta}) + L_2\\tilde\\eta
+
+    integrated with explicit Euler on the tick grid.
+    """
+
+    def __init__(self, vessel: Vessel, gains: Gains) -> None:
+        self.vessel, self.g = vessel, gains
+        self.eta_hat: Vec3 = ZERO
+        self.eta_dot_hat: Vec3 = ZERO
+        self.started = False
+
+    def update(self, eta: Vec3, tau_body: Vec3, dt: float) -> tuple[Vec3, Vec3]:
+        if not self.started:  # initialise the position at the first fix, velocity at rest
+            self.eta_hat, self.started = eta, True
+        ve, g = self.vessel, self.g
+        c, s = math.cos(eta[2]), math.sin(eta[2])
+        p, v = self.eta_hat, self.eta_dot_hat
+        pt = (eta[0] - p[0], eta[1] - p[1], wrap(eta[2] - p[2]))
+        tau_eta = (c * tau_body[0] - s * tau_body[1], s * tau_body[0] + c * tau_body[1], tau_body[2])
+        Cv = ve.C_eta_mul(c, s, v, v)
+        Dv = ve.eta_mul(ve.D, c, s, v)
+        a = ve.eta_mul(ve.Minv, c, s, tuple(tau_eta[i] - Cv[i] - Dv[i] for i in range(3)))  # type: ignore[arg-type]
+        self.eta_hat = tuple(p[i] + dt * (v[i] + g.L1[i] * pt[i]) for i in range(3))  # type: ignore[assignment]
+        self.eta_dot_hat = tuple(v[i] + dt * (a[i] + g.L2[i] * pt[i]) for i in range(3))  # type: ignore[assignment]
+        return self.eta_hat, self.eta_dot_hat

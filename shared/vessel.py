@@ -1,0 +1,191 @@
+"""3-DOF surface vessel model (1) of Kyrkjebø & Pettersen (2003), in Fossen's notation.
+
+Body frame (what a plant integrates):
+
+.. math:: M \\dot\\nu + C(\\nu)\\,\\nu + D\\,\\nu = \\tau, \\qquad \\dot\\eta = J(\\psi)\\,\\nu
+
+Earth-fixed frame (what the controller and the observers use):
+
+.. math:: M_\\eta(\\eta)\\ddot\\eta + C_\\eta(\\eta,\\dot\\eta)\\dot\\eta + D_\\eta(\\eta)\\dot\\eta = \\tau_\\eta,
+   \\quad M_\\eta = J M J^T,\\; D_\\eta = J D J^T,\\; \\tau_\\eta = J\\tau
+
+with the Christoffel-symbol form of :math:`C_\\eta` (Paulsen 1996) that satisfies (18),
+:math:`C_\\eta(\\eta, x)\\,y = C_\\eta(\\eta, y)\\,x`, and :math:`x^T(\\dot M_\\eta - 2C_\\eta)x = 0`.
+
+Two layers: numpy matrix functions (clear, used by tests and cross-checks) and closed-form scalar
+kernels on 3-tuples (the hot path: a 3×3 numpy call costs microseconds, a few float ops nanoseconds).
+SI units and radians throughout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[float, float, float, float, float, float, float, float, float]  # row-major
+
+
+@dataclass(frozen=True, slots=True)
+class VesselParams:
+    """A vessel in bis-scaled (nondimensional) form, as the paper and Fossen & Berge (1997) give it."""
+
+    name: str
+    m: float          # mass [kg]
+    L: float          # length [m]
+    M_bis: tuple[tuple[float, ...], ...]
+    D_bis: tuple[tuple[float, ...], ...]
+    g: float = 9.81
+
+
+# The paper's supply vessel (Fossen & Berge 1997), EQUATIONS.md "The vessel".
+PAPER = VesselParams(
+    name="paper", m=6.4e6, L=76.2,
+    M_bis=((1.1274, 0.0, 0.0), (0.0, 1.8902, -0.0744), (0.0, -0.0744, 0.1278)),
+    D_bis=((0.0414, 0.0, 0.0), (0.0, 0.1775, -0.1073), (0.0, -0.0141, 0.0568)),
+)
+# Fossen's MSS toolbox supply.m: same M'' but lighter damping and m = 6.0e6 kg.
+MSS = VesselParams(
+    name="mss", m=6.0e6, L=76.2,
+    M_bis=((1.1274, 0.0, 0.0), (0.0, 1.8902, -0.0744), (0.0, -0.0744, 0.1278)),
+    D_bis=((0.0358, 0.0, 0.0), (0.0, 0.1183, -0.0124), (0.0, -0.0041, 0.0308)),
+)
+PRESETS: dict[str, VesselParams] = {v.name: v for v in (PAPER, MSS)}
+
+S = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+E3 = np.array([0.0, 0.0, 1.0])
+
+
+def J(psi: float) -> np.ndarray:
+    """Rotation body → earth, :math:`\\dot\\eta = J(\\psi)\\nu`."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def wrap(a: float) -> float:
+    """Angle wrapped to (−π, π]."""
+    a = math.fmod(a + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+def bis_to_si(p: VesselParams) -> tuple[np.ndarray, np.ndarray]:
+    """(M, D) in SI from bis: :math:`M = m T^{-1} M'' T^{-1}`, :math:`D = m\\sqrt{g/L}\\,T^{-1} D'' T^{-1}`,
+    :math:`T^{-1} = \\mathrm{diag}(1, 1, L)`."""
+    Ti = np.diag([1.0, 1.0, p.L])
+    M = p.m * Ti @ np.array(p.M_bis) @ Ti
+    D = p.m * math.sqrt(p.g / p.L) * Ti @ np.array(p.D_bis) @ Ti
+    return M, D
+
+
+def _t9(a: np.ndarray) -> Mat3:
+    return tuple(float(x) for x in a.reshape(9))  # type: ignore[return-value]
+
+
+class Vessel:
+    """SI model of one vessel with matrix forms (tests) and closed-form kernels (hot path)."""
+
+    def __init__(self, params: VesselParams = PAPER) -> None:
+        self.params = params
+        M, D = bis_to_si(params)
+        self.M_np, self.D_np = M, D
+        self.Minv_np = np.linalg.inv(M)
+        self.A_np = S @ M - M @ S  # ∂M_η/∂ψ = J A Jᵀ
+        self.M, self.D, self.Minv, self.A = _t9(M), _t9(D), _t9(self.Minv_np), _t9(self.A_np)
+
+    @cached_property
+    def Md(self) -> Vec3:
+        """Diagonal of M_η at ψ = 0 (= diag M), used for pole-placement gains."""
+        return (self.M[0], self.M[4], self.M[8])
+
+    # ---------------------------------------------------------------- matrix forms (numpy)
+    def C_np(self, nu: np.ndarray) -> np.ndarray:
+        """Body-frame Coriolis–centripetal matrix incl. added mass, skew-symmetric."""
+        M = self.M_np
+        u, v, r = nu
+        a = M[1, 1] * v + M[1, 2] * r
+        return np.array([[0.0, 0.0, -a], [0.0, 0.0, M[0, 0] * u], [a, -M[0, 0] * u, 0.0]])
+
+    def M_eta_np(self, psi: float) -> np.ndarray:
+        j = J(psi)
+        return j @ self.M_np @ j.T
+
+    def D_eta_np(self, psi: float) -> np.ndarray:
+        j = J(psi)
+        return j @ self.D_np @ j.T
+
+    def dM_eta_np(self, psi: float) -> np.ndarray:
+        """:math:`M'(\\psi) = \\partial M_\\eta / \\partial\\psi = J A J^T`."""
+        j = J(psi)
+        return j @ self.A_np @ j.T
+
+    def C_eta_np(self, psi: float, x: np.ndarray) -> np.ndarray:
+        """Christoffel form :math:`C_\\eta(\\psi,x) = \\tfrac12[M' x_3 + (M'x)e_3^T - e_3(M'x)^T]`."""
+        Mp = self.dM_eta_np(psi)
+        Mpx = Mp @ x
+        return 0.5 * (Mp * x[2] + np.outer(Mpx, E3) - np.outer(E3, Mpx))
+
+    def C_eta_fossen_np(self, psi: float, eta_dot: np.ndarray) -> np.ndarray:
+        """Fossen's form :math:`J(C(\\nu) - M S(r))J^T`: same vector, does not satisfy (18)."""
+        j = J(psi)
+        nu = j.T @ eta_dot
+        return j @ (self.C_np(nu) - self.M_np @ S * nu[2]) @ j.T
+
+    # ---------------------------------------------------------------- closed-form kernels
+    def mul(self, A: Mat3, x: Vec3) -> Vec3:
+        a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+        x0, x1, x2 = x
+        return (a0 * x0 + a1 * x1 + a2 * x2, a3 * x0 + a4 * x1 + a5 * x2, a6 * x0 + a7 * x1 + a8 * x2)
+
+    def Cnu(self, nu: Vec3) -> Vec3:
+        """:math:`C(\\nu)\\nu` in the body frame."""
+        M = self.M
+        u, v, r = nu
+        a = M[4] * v + M[5] * r
+        b = M[0] * u
+        return (-a * r, b * r, a * u - b * v)
+
+    def nu_dot(self, nu_r: Vec3, tau: Vec3) -> Vec3:
+        """(1) body frame: :math:`\\dot\\nu = M^{-1}(\\tau - C(\\nu_r)\\nu_r - D\\nu_r)`."""
+        c = self.Cnu(nu_r)
+        d = self.mul(self.D, nu_r)
+        return self.mul(self.Minv, (tau[0] - c[0] - d[0], tau[1] - c[1] - d[1], tau[2] - c[2] - d[2]))
+
+    def eta_mul(self, B: Mat3, c: float, s: float, x: Vec3) -> Vec3:
+        """:math:`J B J^T x` for B in {M, D, M⁻¹, A} with c = cos ψ, s = sin ψ."""
+        x0, x1, x2 = x
+        xb = (c * x0 + s * x1, -s * x0 + c * x1, x2)
+        y0, y1, y2 = self.mul(B, xb)
+        return (c * y0 - s * y1, s * y0 + c * y1, y2)
+
+    def C_eta_mul(self, c: float, s: float, x: Vec3, y: Vec3) -> Vec3:
+        """:math:`C_\\eta(\\psi, x)\\,y = \\tfrac12[J A J^T y\\,x_3 + J A J^T x\\,y_3 - e_3\\,(J A J^T x)\\cdot y]`."""
+        A = self.A
+        xb = (c * x[0] + s * x[1], -s * x[0] + c * x[1], x[2])
+        yb = (c * y[0] + s * y[1], -s * y[0] + c * y[1], y[2])
+        ax = self.mul(A, xb)
+        ay = self.mul(A, yb)
+        x3, y3 = x[2], y[2]
+        b0 = 0.5 * (ay[0] * x3 + ax[0] * y3)
+        b1 = 0.5 * (ay[1] * x3 + ax[1] * y3)
+        b2 = 0.5 * (ay[2] * x3 + ax[2] * y3 - (ax[0] * yb[0] + ax[1] * yb[1] + ax[2] * yb[2]))
+        return (c * b0 - s * b1, s * b0 + c * b1, b2)
+
+
+def rot(c: float, s: float, v: Vec3) -> Vec3:
+    """:math:`J(\\psi) v`."""
+    return (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+
+
+def rot_t(c: float, s: float, v: Vec3) -> Vec3:
+    """:math:`J(\\psi)^T v`."""
+    return (c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
+
+
+def vessel(name: str) -> Vessel:
+    """A vessel preset by name (``paper`` or ``mss``)."""
+    return Vessel(PRESETS[name])

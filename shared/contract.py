@@ -361,24 +361,31 @@ def _encode_pose(p: PoseMsg) -> bytes:
     return b"\x0a" + bytes((len(ts),)) + ts + b"\x12\x05world\x1a" + bytes((len(pose),)) + pose
 
 
+@cache
+def _encoder(kind: str) -> Any:
+    """A straight-line encoder for one kind, generated from its dataclass fields (no per-field
+    reflection on the hot path; the field names are the contract's own identifiers)."""
+    lines = ["def enc(m):", "    p = cls()"]
+    for f in fields(MESSAGES[kind]):
+        k = _field_kind(str(f.type))
+        if k == "Dof3":
+            lines.append(f"    s = p.{f.name}; s.x, s.y, s.yaw = m.{f.name}")
+        elif k == "KeySeq[]":
+            lines.append(f"    r = p.{f.name}")
+            lines.append(f"    for i in m.{f.name}: r.add(key=i.key, seq=i.seq)")
+        else:
+            lines.append(f"    p.{f.name} = m.{f.name}")
+    lines.append("    return p.SerializeToString()")
+    scope: dict[str, Any] = {"cls": proto_class(kind)}
+    exec("\n".join(lines), scope)  # source built from our own dataclass field names
+    return scope["enc"]
+
+
 def encode(msg: Any) -> bytes:
     """Dataclass message → protobuf bytes."""
     if msg.KIND == POSE_KIND:
         return _encode_pose(msg)
-    cls = proto_class(msg.KIND)
-    p = cls()
-    for f in fields(msg):
-        v = getattr(msg, f.name)
-        if isinstance(v, tuple):
-            sub = getattr(p, f.name)
-            sub.x, sub.y, sub.yaw = v
-        elif isinstance(v, list):
-            rep = getattr(p, f.name)
-            for item in v:
-                rep.add(key=item.key, seq=item.seq)
-        else:
-            setattr(p, f.name, v)
-    return p.SerializeToString()
+    return _encoder(msg.KIND)(msg)
 
 
 def decode(kind: str, payload: bytes) -> Any:

@@ -20,9 +20,9 @@ Layer(writer.put_path, ...)``); if the wrapper has a ``tick(t, k)`` method it is
 of every tick, before the node publishes, so that messages it held back can be released in sim time.
 Only the lockstep control plane (``clock/tick``, ``clock/ack/*``) bypasses it.
 
-Receive path. :class:`Reader` subscribes to a set of key suffixes and queues every sample (zenoh
-network thread → one :class:`queue.SimpleQueue`); the owner decodes in its own thread with
-:meth:`Reader.decode`, which rejects undecodable and non-finite payloads (counted, never raised).
+Receive path. :class:`Reader` subscribes to a set of key suffixes and hands every sample either to a
+handler on the zenoh network thread or to a queue; :meth:`Reader.decode` rejects undecodable and
+non-finite payloads (counted, never raised).
 
 Liveliness: every service holds a token ``alive/{service}`` (:func:`declare_alive`); :class:`AliveWatcher`
 follows which services of a run are alive.
@@ -228,14 +228,19 @@ class Writer:
     """All puts of one service. ``publish(suffix, msg, t, k)`` encodes and sends through
     :attr:`put_path`; :meth:`take_puts` returns the ``(key, seq)`` actually put since the last call."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, *, block: bool = False,
+    def __init__(self, session: zenoh.Session, run_id: str, *, block: bool = True,
                  epoch_ns: int = 0) -> None:
         import zenoh
 
         self.session = session
         self.run_id = run_id
         self.epoch_ns = epoch_ns
+        # BLOCK (the default, real time too): DROP gives up on a put after 1 ms of a busy transmit queue,
+        # which on a loaded machine loses bursts such as a plant's state + pose; and DROP with express
+        # drops whole bursts outright. A stalled subscriber stalls a BLOCK publisher only once the TCP
+        # buffers are full (minutes at these rates), and a dead one closes its link at once.
         self._cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self.express = block
         self._pubs: dict[str, Any] = {}
         self._counters: dict[str, int] = {}
         self._puts: list[KeySeq] = []
@@ -246,7 +251,7 @@ class Writer:
         pub = self._pubs.get(suffix)
         if pub is None:
             pub = self.session.declare_publisher(key(self.run_id, suffix), congestion_control=self._cc,
-                                                 express=True)
+                                                 express=self.express)
             self._pubs[suffix] = pub
         return pub
 
@@ -300,21 +305,25 @@ class Received:
     reason: str = ""
 
 
-Validator = Callable[[str, Any], str | None]  # (suffix, decoded msg) -> reason to reject, or None
+Validator = Callable[[str, Any, int], str | None]  # (suffix, decoded msg, put tick) -> reason, or None
 
 
 class Reader:
-    """Subscriptions to a set of key suffixes, all queued into :attr:`events` as ``(suffix, sample)``.
+    """Subscriptions to a set of key suffixes.
 
-    The zenoh callback only enqueues (it runs on the network thread); decoding happens in the owner's
-    thread via :meth:`decode`. Extra callers may push their own events (e.g. a wake-up) into the queue.
+    Without ``handler`` every sample is queued into :attr:`events` as ``(suffix, sample)`` and the owner
+    decodes it in its own thread with :meth:`decode`. With ``handler``, ``handler(suffix, sample)`` runs
+    directly on the zenoh network thread (no thread hop: the lowest latency; the handler must lock
+    what it shares and must not raise).
     """
 
     def __init__(self, session: zenoh.Session, run_id: str, suffixes: Iterable[str] = (),
-                 *, validator: Validator | None = None, events: queue.SimpleQueue[Any] | None = None) -> None:
+                 *, validator: Validator | None = None, events: queue.SimpleQueue[Any] | None = None,
+                 handler: Callable[[str, Any], None] | None = None) -> None:
         self.session = session
         self.run_id = run_id
         self.events: queue.SimpleQueue[Any] = events if events is not None else queue.SimpleQueue()
+        self.handler = handler
         self.validator = validator
         self._subs: dict[str, Any] = {}
         self._kinds: dict[str, str] = {}
@@ -330,10 +339,16 @@ class Reader:
         if suffix in self._subs:
             return
         self._kinds[suffix] = kind_for_suffix(suffix)
-        put = self.events.put
+        if self.handler is not None:
+            handler = self.handler
 
-        def on_sample(sample: Any, _s: str = suffix) -> None:
-            put((_s, sample))
+            def on_sample(sample: Any, _s: str = suffix) -> None:
+                handler(_s, sample)
+        else:
+            put = self.events.put
+
+            def on_sample(sample: Any, _s: str = suffix) -> None:
+                put((_s, sample))
 
         self._subs[suffix] = self.session.declare_subscriber(
             key(self.run_id, suffix), zenoh.handlers.Callback(on_sample, indirect=False))
@@ -357,7 +372,7 @@ class Reader:
         if kind != POSE_KIND and not finite(msg):
             return self._reject(suffix, seq, k, epoch, now, f"{suffix}: non-finite value in {kind}")
         if self.validator is not None:
-            why = self.validator(suffix, msg)
+            why = self.validator(suffix, msg, k)
             if why:
                 return self._reject(suffix, seq, k, epoch, now, f"{suffix}: {why}")
         return Received(suffix, msg, seq, k, epoch, now)

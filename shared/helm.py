@@ -57,6 +57,11 @@ def plan_reference(plan: tuple[PlanPoint, ...], eta0: Vec3, dt: float, steps: in
         Uc, psic = plan[i].speed, plan[i].heading
         Udot = min(max((Uc - U) / T_U, -a_max), a_max)
         rdot = omega_t**2 * wrap(psic - psi) - 2.0 * omega_t * r
+        U_next = max(U + dt * Udot, 0.0)
+        r_next = min(max(r + dt * rdot, -r_max), r_max)
+        # report the rates the reference really has: a rate held at its limit does not accelerate, and a
+        # feedforward of the unclamped ψ̈_d would keep pushing the ship into the turn faster than planned
+        Udot, rdot = (U_next - U) / dt, (r_next - r) / dt
         c, s = math.cos(psi), math.sin(psi)
         etas.append((x, y, psi))
         vels.append((U * c, U * s, r))
@@ -64,8 +69,7 @@ def plan_reference(plan: tuple[PlanPoint, ...], eta0: Vec3, dt: float, steps: in
         x += dt * U * c
         y += dt * U * s
         psi += dt * r
-        U = max(U + dt * Udot, 0.0)
-        r = min(max(r + dt * rdot, -r_max), r_max)
+        U, r = U_next, r_next
     return Reference(dt, tuple(etas), tuple(vels), tuple(accs))
 
 

@@ -22,10 +22,11 @@ Messages
 
     * ``shipsync sim`` (metadata ``time_base = sim``): ``log_time = publish_time = round(stamp · 1e9)``,
       the simulated time of the message.
-    * live logger (``time_base = wall``): ``log_time`` = wall-clock receive time (Unix epoch,
-      clamped so it never decreases within a file), ``publish_time`` = the message's sim stamp
-      (``round(stamp · 1e9)``; 0 when the payload does not decode or the stamp is not a finite
-      non-negative number).
+    * live logger (``time_base = wall``): ``log_time`` = wall-clock receive time (Unix epoch ns, taken
+      when the logger takes the sample off its queue, microseconds after arrival unless it is
+      saturated; clamped so it never decreases within a file), ``publish_time`` = the message's sim
+      stamp (``round(stamp · 1e9)``, read by :func:`peek_stamp`; 0 when the payload is malformed or
+      the stamp is not a finite non-negative number).
 
     Messages appear in the file in ``log_time`` order; replay and every reader use ``log_time``.
 Chunks
@@ -58,7 +59,6 @@ from __future__ import annotations
 
 import heapq
 import io
-import itertools
 import json
 import math
 import platform
@@ -117,7 +117,8 @@ class SeqAudit:
     ``gaps`` the number of holes opened, ``late`` the out-of-order arrivals that filled a hole,
     ``duplicates`` repeats. A publisher restart (seq drops back to or below the first seq of the
     current epoch after more than :attr:`RESTART_WINDOW` messages) starts a new epoch and counts in
-    ``restarts``. ``undecodable`` counts payloads whose header could not be read.
+    ``restarts``. ``undecodable`` counts payloads whose first field is malformed (:func:`peek_stamp`);
+    ``shipsync info --verify`` decodes every message in full.
     """
 
     RESTART_WINDOW = 8
@@ -208,9 +209,76 @@ def peek_header(kind: str, data: bytes) -> tuple[int, int | None]:
     if kind == contract.POSE_KIND:
         ts = msg.timestamp
         return max(0, ts.seconds * 1_000_000_000 + ts.nanos), None
-    stamp = msg.stamp
-    ns = round(stamp * 1e9) if math.isfinite(stamp) and 0.0 <= stamp < 1.8e10 else 0
-    return ns, msg.seq
+    return _ns(msg.stamp), msg.seq
+
+
+_DOUBLE = struct.Struct("<d")
+
+
+def _varint(data: bytes, i: int) -> tuple[int, int]:
+    out = shift = 0
+    while True:
+        b = data[i]
+        i += 1
+        out |= (b & 0x7F) << shift
+        if b < 0x80:
+            return out, i
+        shift += 7
+        if shift > 63:
+            raise ValueError("varint too long")
+
+
+def _ns(stamp_s: float) -> int:
+    return round(stamp_s * 1e9) if math.isfinite(stamp_s) and 0.0 <= stamp_s < 1.8e10 else 0
+
+
+def peek_stamp(kind: str, data: bytes) -> int | None:
+    """The payload's stamp in ns, read from its first field without decoding the message.
+
+    Every contract message puts ``stamp`` (a double) first, a ``foxglove.PoseInFrame`` its Timestamp;
+    protobuf writes fields in order and leaves a zero out. Returns 0 when the field is absent or not a
+    finite non-negative time, None when the payload cannot be a message of that kind (its first field
+    is malformed: wrong wire type, truncated). About ten times cheaper than a full parse, which is what
+    lets the logger keep up with 100k messages/s.
+    """
+    if not data:
+        return 0
+    tag = data[0]
+    if tag >= 0x80:  # a multi-byte tag: a field number above 15 comes first, earlier ones are defaults
+        try:
+            tag = _varint(data, 0)[0]
+        except (IndexError, ValueError):
+            return None
+    field_no, wire = tag >> 3, tag & 7
+    if field_no == 0 or wire > 5:
+        return None
+    if kind == contract.POSE_KIND:
+        if tag != 0x0A:
+            return None if field_no == 1 else 0
+        try:
+            ln, i = _varint(data, 1)
+            end = i + ln
+            if end > len(data):
+                return None
+            sec = nanos = 0
+            while i < end:
+                t = data[i]
+                if t == 0x08:
+                    sec, i = _varint(data, i + 1)
+                elif t == 0x10:
+                    nanos, i = _varint(data, i + 1)
+                else:
+                    return None
+        except (IndexError, ValueError):
+            return None
+        if sec >= 1 << 63:  # int64 on the wire
+            return 0
+        return sec * 1_000_000_000 + min(nanos, 999_999_999) if i == end else None
+    if tag != 0x09:
+        return None if field_no == 1 else 0
+    if len(data) < 9:
+        return None
+    return _ns(_DOUBLE.unpack_from(data, 1)[0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -491,6 +559,7 @@ class _Chan:
     cid: int
     kind: str
     audit: SeqAudit
+    auto_seq: int = 0
 
 
 class RunWriter:
@@ -512,6 +581,7 @@ class RunWriter:
         self.received = 0
         self.undecodable = 0
         self.unknown_keys = 0
+        self.last_stamp_ns = 0
         self._channels: dict[str, _Chan] = {}
         self._schemas: dict[str, int] = {}
         self._last_log_time = 0
@@ -558,13 +628,16 @@ class RunWriter:
               sequence: int | None) -> None:
         """Append one message whose times and bus sequence number the caller knows (``shipsync sim``).
 
-        ``sequence`` None or 0: unknown, not audited."""
+        ``sequence`` None: the message has no seq of its own (``pose/*``); like the bus, the writer
+        numbers such a channel's messages 1, 2, … ``sequence`` 0: unknown, not audited."""
         ch = self._channels.get(suffix) or self._channel(suffix, kind)
+        if sequence is None:
+            ch.auto_seq += 1
+            sequence = ch.auto_seq
         if sequence:
             ch.audit.add(sequence)
         else:
             ch.audit.count += 1
-            sequence = 0
         self.received += 1
         self._sink.add_message(ch.cid, log_time_ns, publish_time_ns, sequence, data)
 
@@ -580,19 +653,25 @@ class RunWriter:
             log_time_ns = self._last_log_time
         self._last_log_time = log_time_ns
         self.received += 1
-        stamp_ns = 0
-        if ch.kind:
-            try:
-                stamp_ns, hseq = peek_header(ch.kind, data)
-            except contract.ContractError:
+        stamp_ns: int | None = 0
+        kind = ch.kind
+        if kind:
+            if seq is None:  # no bus header: the seq has to come from the payload
+                try:
+                    stamp_ns, seq = peek_header(kind, data)
+                except contract.ContractError:
+                    stamp_ns = None
+            else:
+                stamp_ns = peek_stamp(kind, data)
+            if stamp_ns is None:
                 self.undecodable += 1
                 ch.audit.undecodable += 1
-            else:
-                if seq is None:
-                    seq = hseq
+                stamp_ns = 0
+            elif stamp_ns > self.last_stamp_ns:
+                self.last_stamp_ns = stamp_ns
         else:
             self.unknown_keys += 1
-        if seq and seq > 0:
+        if seq is not None and seq > 0:
             ch.audit.add(seq)
         else:
             ch.audit.count += 1
@@ -605,6 +684,9 @@ class RunWriter:
 
     def flush(self) -> None:
         self._sink.flush()
+
+    def missing_total(self) -> int:
+        return sum(c.audit.missing for c in self._channels.values())
 
     def audit(self) -> dict[str, dict[str, Any]]:
         return {s: c.audit.as_dict() for s, c in sorted(self._channels.items())}
@@ -775,20 +857,32 @@ class Recording:
         ``suffixes``: a collection of suffixes or a predicate on the suffix; ``start_ns``/``end_ns``:
         absolute log times, both inclusive.
         """
+        chans = {cid: (c.suffix, c.kind) for cid, c in self.channels.items()}
+        for cid, _seq, data, lt, pt in self.ordered(suffixes=suffixes, start_ns=start_ns, end_ns=end_ns):
+            s, k = chans[cid]
+            yield LoggedMessage(s, k, data, lt, pt)
+
+    def channel_ids(self, suffixes: Iterable[str] | Callable[[str], bool] | None) -> set[int]:
         if suffixes is None:
-            wanted = set(self.channels)
-        elif callable(suffixes):
-            wanted = {cid for cid, c in self.channels.items() if suffixes(c.suffix)}
-        else:
-            names = set(suffixes)
-            wanted = {cid for cid, c in self.channels.items() if c.suffix in names}
+            return set(self.channels)
+        if callable(suffixes):
+            return {cid for cid, c in self.channels.items() if suffixes(c.suffix)}
+        names = set(suffixes)
+        return {cid for cid, c in self.channels.items() if c.suffix in names}
+
+    def ordered(self, *, suffixes: Iterable[str] | Callable[[str], bool] | None = None,
+                start_ns: int | None = None,
+                end_ns: int | None = None) -> Iterator[tuple[int, int, bytes, int, int]]:
+        """Like :meth:`messages`, as raw ``(channel_id, sequence, data, log_time, publish_time)``."""
+        wanted = self.channel_ids(suffixes)
         lo = 0 if start_ns is None else start_ns
         hi = (1 << 64) if end_ns is None else end_ns
         chans = {cid: (c.suffix, c.kind) for cid, c in self.channels.items()}
         if not self.summary.chunk_indexes:
             if self.message_count:  # an unchunked file from another writer
-                yield from self._messages_slow(wanted, lo, hi, chans)
+                yield from self._messages_slow(wanted, lo, hi)
             return
+
         def relevant(c: Any) -> bool:
             ids = c.message_index_offsets
             return (c.message_end_time >= lo and c.message_start_time <= hi
@@ -805,21 +899,28 @@ class Recording:
                 group.append(ci)
                 group_end = max(group_end, ci.message_end_time)
                 continue
-            batches = []
-            for g in sorted(group, key=lambda c: c.chunk_start_offset):
-                batch = [m for m in self._chunk_messages(g, chans) if m[0] in wanted and lo <= m[3] <= hi]
-                if any(b[3] < a[3] for a, b in itertools.pairwise(batch)):
-                    batch.sort(key=lambda m: m[3])
-                batches.append(batch)
-            merged = batches[0] if len(batches) == 1 else heapq.merge(*batches, key=lambda m: m[3])
-            for cid, _seq, data, lt, pt in merged:
-                s, k = chans[cid]
-                yield LoggedMessage(s, k, data, lt, pt)
+            sel = None if len(wanted) == len(chans) else wanted
+            batches = [self._chunk_messages(g, chans, sel, lo, hi)
+                       for g in sorted(group, key=lambda c: c.chunk_start_offset)]
+            if len(batches) == 1:
+                yield from batches[0]
+            elif batches:
+                yield from heapq.merge(*batches, key=lambda m: m[3])
             if ci is not None:
                 group, group_end = [ci], ci.message_end_time
 
-    def _chunk_messages(self, ci: Any,
-                        chans: dict[int, tuple[str, str]]) -> list[tuple[int, int, bytes, int, int]]:
+    def iter_raw(self) -> Iterator[tuple[int, int, bytes, int, int]]:
+        """Every message record in file order as ``(channel_id, sequence, data, log_time, publish_time)``,
+        CRCs checked: what ``info --verify`` reads."""
+        chans = {cid: (c.suffix, c.kind) for cid, c in self.channels.items()}
+        for ci in sorted(self.summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            yield from self._chunk_messages(ci, chans, sort=False)
+
+    def _chunk_messages(self, ci: Any, chans: dict[int, tuple[str, str]], wanted: set[int] | None = None,
+                        lo: int = 0, hi: int = 1 << 64, *,
+                        sort: bool = True) -> list[tuple[int, int, bytes, int, int]]:
+        """The chunk's messages on ``wanted`` channels within ``[lo, hi]``, CRC checked; sorted by log
+        time (stably) unless ``sort`` is false."""
         self._f.seek(ci.chunk_start_offset)
         rec = self._f.read(ci.chunk_length)
         try:
@@ -838,8 +939,12 @@ class Recording:
         if crc and zlib.crc32(raw) != crc:
             raise McapLogError(f"{self.path}: chunk at byte {ci.chunk_start_offset} fails its CRC")
         out: list[tuple[int, int, bytes, int, int]] = []
+        append = out.append
         n = len(raw)
         off = 0
+        last = -1
+        ordered = True
+        every = wanted is None and lo <= ci.message_start_time and ci.message_end_time <= hi
         unpack_rec, unpack_msg = _REC.unpack_from, _MSG_BODY.unpack_from
         try:
             while off < n:
@@ -848,22 +953,26 @@ class Recording:
                     cid, seq, lt, pt = unpack_msg(raw, off + 9)
                     if cid not in chans:
                         raise ValueError(f"message on unknown channel {cid}")
-                    out.append((cid, seq, raw[off + 31:off + 9 + ln], lt, pt))
+                    if every or ((wanted is None or cid in wanted) and lo <= lt <= hi):
+                        append((cid, seq, raw[off + 31:off + 9 + ln], lt, pt))
+                        if lt < last:
+                            ordered = False
+                        last = lt
                 off += 9 + ln
         except (struct.error, ValueError) as exc:
             raise McapLogError(f"{self.path}: corrupt chunk at byte {ci.chunk_start_offset}: {exc}") from None
+        if sort and not ordered:
+            out.sort(key=lambda m: m[3])  # stable: file order among equal times
         return out
 
-    def _messages_slow(self, wanted: set[int], lo: int, hi: int,
-                       chans: dict[int, tuple[str, str]]) -> Iterator[LoggedMessage]:
+    def _messages_slow(self, wanted: set[int], lo: int, hi: int) -> Iterator[tuple[int, int, bytes, int, int]]:
         from mcap.exceptions import McapError
         from mcap.stream_reader import CRCValidationError
 
         try:
             for _schema, ch, m in self._reader.iter_messages(log_time_order=True):
                 if ch.id in wanted and lo <= m.log_time <= hi:
-                    s, k = chans[ch.id]
-                    yield LoggedMessage(s, k, m.data, m.log_time, m.publish_time)
+                    yield ch.id, m.sequence, m.data, m.log_time, m.publish_time
         except (McapError, CRCValidationError, struct.error, ValueError) as exc:
             raise McapLogError(f"{self.path}: corrupt MCAP: {exc}") from None
 
@@ -1068,9 +1177,7 @@ def recover_file(src: str | Path, dst: str | Path) -> RecoverReport:
                                   suffix, kind, SeqAudit())
         new_cid, suffix, kind, audit = out
         if kind:
-            try:
-                peek_header(kind, m.data)
-            except contract.ContractError:
+            if peek_stamp(kind, m.data) is None:
                 undecodable += 1
                 audit.undecodable += 1
         else:

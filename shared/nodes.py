@@ -20,6 +20,7 @@ import math
 import time
 import zlib
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any, Protocol
 
 from shared.contract import (
@@ -33,12 +34,12 @@ from shared.contract import (
 )
 from shared.control import Gains, full_state_law, sync_law, tracking_law
 from shared.helm import Helm, Reference, plan_reference
-from shared.observer import OwnShipObserver, SyncObserver
+from shared.observer import ObserverState, OwnShipObserver, SyncObserver
 from shared.offset import Offset, offset_from
 from shared.plant import GaussMarkovBias, Plant, saturate
 from shared.scenario import Scenario
 from shared.sensor import Sensor
-from shared.vessel import Vec3, Vessel, rot, vessel
+from shared.vessel import Vec3, Vessel, rot, vessel, wrap
 
 ZERO: Vec3 = (0.0, 0.0, 0.0)
 STEPPED: tuple[str, ...] = (
@@ -90,6 +91,24 @@ class PlantNode:
         self.plant.reset(seed_for(seed, self.service))
         self.seq = 0
         self.publish_pose = True
+        w = sc.tables["watchdog"]
+        self.hold_s, self.ramp_s = w["cmd_hold_s"], w["cmd_ramp_s"]
+        self.status = ""   # the alarm, while there is one (goes into the service's health)
+        self.alarms = 0    # times the stale-command alarm was raised
+
+    def _stale_command(self, k: int, tau: Vec3, stamp: float) -> Vec3:
+        """Watchdog: a command older than ``cmd_hold_s`` at the start of the step is ramped to zero over
+        ``cmd_ramp_s`` (a thruster must not push on for ever on a lost link), with an alarm."""
+        age = (k - 1) * self.dt - stamp
+        if age <= self.hold_s + 1e-9:
+            if self.status:
+                self.status = ""
+            return tau
+        f = max(0.0, 1.0 - (age - self.hold_s) / self.ramp_s)
+        if not self.status:
+            self.alarms += 1
+        self.status = f"ALARM: command {age:.1f} s old, thrust ramped to {100.0 * f:.0f} %"
+        return (f * tau[0], f * tau[1], f * tau[2])
 
     def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
         origin = 0
@@ -97,6 +116,8 @@ class PlantNode:
             cmd = inbox.get(self.inputs[0])
             tau = cmd.tau if cmd is not None else ZERO
             origin = cmd.origin_ns if cmd is not None else 0
+            if cmd is not None:
+                tau = self._stale_command(k, tau, cmd.stamp)
             self.plant.step(tau, self.dt)
         p = self.plant
         self.seq += 1
@@ -143,18 +164,64 @@ class ObserverNode:
         self.max_age = sc.tables["controller"]["max_meas_age_s"]
         self.init_from_fix = sc.tables["controller"]["observer_init"] == "first-fix"
         self.seq = 0
+        self.init = sc.tables["controller"]["observer_init"]
+        self.fit_s = sc.tables["watchdog"]["reacquire_s"]
+        self._fixes: list[tuple[float, Vec3, Vec3]] = []
+        self.first_k: int | None = None  # > 0: joined a run in progress (a restart)
+        self.status = ""
+
+    def _fit(self, ms: Measurement, e: Vec3) -> bool:
+        """Collect fixes; once they span ``reacquire_s``, start the observer from a least-squares line
+        through them: positions and velocities from measurements alone, no a priori knowledge."""
+        fx = self._fixes
+        if not fx or ms.stamp > fx[-1][0]:
+            fx.append((ms.stamp, ms.eta, e))
+        if len(fx) < 3 or fx[-1][0] - fx[0][0] < self.fit_s - 1e-9:
+            self.status = f"re-acquiring: {len(fx)} fixes over {fx[-1][0] - fx[0][0]:.1f} s"
+            return False
+        ts = [f[0] for f in fx]
+        tm = sum(ts) / len(ts)
+        stt = sum((ti - tm) ** 2 for ti in ts)
+
+        def line(j: int) -> tuple[Vec3, Vec3]:
+            pos, vel = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            for d in range(3):
+                ys = [f[j][d] for f in fx]
+                if d == 2:  # unwrap headings along the window
+                    for i in range(1, len(ys)):
+                        ys[i] = ys[i - 1] + wrap(ys[i] - ys[i - 1])
+                ym = sum(ys) / len(ys)
+                slope = sum((ti - tm) * (yi - ym) for ti, yi in zip(ts, ys, strict=True)) / stt
+                pos[d], vel[d] = ym + slope * (ts[-1] - tm), slope
+            return (pos[0], pos[1], pos[2]), (vel[0], vel[1], vel[2])
+
+        (ps, vs), (pe, ve) = line(1), line(2)
+        self.obs.x = ObserverState(e_hat=pe, e_dot_hat=ve, eta_s_hat=ps, eta_s_dot_hat=vs)
+        fx.clear()
+        return True
 
     def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+        if self.first_k is None:
+            self.first_k = k
         mm, ms = inbox.get("meas/main"), inbox.get("meas/supply")
         if mm is None or ms is None:
             return []
         t = k * self.dt
         age = t - min(mm.stamp, ms.stamp)
         correct = age <= self.max_age
+        # without fresh measurements: predict, do not correct, and say so (Estimate.corrected)
+        self.status = "" if correct else f"predicting: newest measurements {age:.1f} s old"
         e = self.offset.error(mm.stamp, ms.eta, mm.eta)
         ob = self.obs
-        if self.init_from_fix and self.seq == 0:
-            ob.initialize(ms.eta, e)
+        if self.seq == 0:
+            # A restarted observer knows nothing of the run so far. Starting it from zero far from the origin
+            # would make a velocity transient of ω_o·|η| (hundreds of m/s), and from the first fix with zero
+            # velocities a surge of the full speed: it fits its first fixes instead.
+            init = "fit" if self.first_k > 0 else self.init
+            if init == "fit" and not (correct and self._fit(ms, e)):
+                return []
+            if init == "first-fix":
+                ob.initialize(ms.eta, e)
         x = ob.update(ms.eta, e, self.dt, correct)
         self.seq += 1
         return [("est", Estimate(
@@ -189,14 +256,104 @@ class ControllerNode:
         self.last_tau: Vec3 = ZERO
         self.seq = 0
         self.mode_seq = 0
+        # watchdog (see _watch): never less than a sensor period plus the three-tick pipeline
+        w = sc.tables["watchdog"]
+        self.degraded_after = max(w["degraded_after_s"], 1.0 / sc.sensor_hz + 3.0 * sc.dt + 1e-9)
+        self.recover_after = w["recover_after_s"]
+        self.reacquire_s = w["reacquire_s"]
+        self.breakaway_after = w["breakaway_after_s"] if w["breakaway"] else math.inf
+        self.nominal: Offset = self.offset  # what the observer's estimates are relative to
+        self.reason = ""
+        self.status = ""
+        self.first_k: int | None = None
+        self.fresh_since: float | None = None
+        self.last_est: tuple[float, int] = (-math.inf, 0)  # (stamp, seq) of the newest estimate
+        self.age = 0.0
+        self.mode_changes = 0
+
+    def _info_age(self, t: float, inbox: Mapping[str, Any]) -> float | None:
+        """Age of the newest measurement behind what the law would use now (None: nothing yet)."""
+        if self.law == "sync":
+            est = inbox.get("est")
+            return None if est is None else (t - est.stamp) + max(est.meas_age_s, 0.0)
+        if self.law == "full-state":
+            sm, ss = inbox.get("state/main"), inbox.get("state/supply")
+            return None if sm is None or ss is None else t - min(sm.stamp, ss.stamp)
+        meas = inbox.get("meas/supply")
+        return None if meas is None else t - meas.stamp
+
+    def _watch(self, t: float, inbox: Mapping[str, Any]) -> None:
+        """SYNCHRONIZED → DEGRADED when the newest measurement behind the estimate is older than
+        ``degraded_after_s`` (the observer is predicting, or the estimates stopped coming), back after
+        ``recover_after_s`` of fresh ones; → BREAKAWAY (latched) past ``breakaway_after_s``: open the
+        separation and clear ahead, as the replenishment manuals prescribe when station cannot be kept."""
+        age = self._info_age(t, inbox)
+        if age is None:  # nothing received yet: the silence counts from this controller's start, less the
+            # time an observer takes to fit its first fixes
+            age = max(0.0, t - (self.first_k or 0) * self.dt - self.reacquire_s)
+        est = inbox.get("est") if self.law == "sync" else None
+        restarted = False
+        if est is not None and est.stamp > self.last_est[0]:
+            restarted = est.seq < self.last_est[1]  # a newer estimate with a lower seq: a new observer
+            self.last_est = (est.stamp, est.seq)
+        self.age = age
+        if self.mode == ModeKind.BREAKAWAY:
+            return
+        if age > self.breakaway_after:
+            self._breakaway(t, f"watchdog: newest measurement {age:.1f} s old "
+                               f"(> {self.breakaway_after:g} s), breakaway")
+        elif age > self.degraded_after or restarted:
+            why = ("observer restarted, re-acquiring" if restarted else
+                   f"newest measurement {age:.1f} s old (> {self.degraded_after:g} s)")
+            self.fresh_since = t if restarted else None
+            self._set(ModeKind.DEGRADED, why)
+        elif self.mode == ModeKind.DEGRADED:
+            if self.fresh_since is None:
+                self.fresh_since = t
+            if t - self.fresh_since >= self.recover_after - 1e-9:
+                self._set(ModeKind.SYNCHRONIZED, "inputs fresh again")
+
+    def _set(self, mode: ModeKind, reason: str) -> None:
+        if mode != self.mode:
+            self.mode_changes += 1
+        self.mode, self.reason = mode, reason
+        self.status = "" if mode == ModeKind.SYNCHRONIZED else f"{mode.name}: {reason}"
+
+    def _breakaway(self, t: float, reason: str) -> None:
+        """From now on steer for the breakaway offset (the scheduled one starts here instead)."""
+        at = self.nominal.breakaway_at
+        self.offset = replace(self.nominal, breakaway_at=t if at < 0.0 or at > t else at)
+        self._set(ModeKind.BREAKAWAY, reason)
+
+    def _shift(self, t: float, est: Estimate) -> tuple[Vec3, Vec3, Vec3]:
+        """Δ = station(breakaway offset) − station(the observer's offset), with its first two time
+        derivatives (central differences, the main ship's heading extrapolated with its estimated rate)."""
+        op = self.nominal.r[2]
+        psi, r, dr = est.eta_m_hat[2] - op, est.eta_m_dot_hat[2], est.eta_m_ddot_hat[2]
+        h = 0.05
+
+        def delta(tau: float) -> tuple[float, float]:
+            pose = (0.0, 0.0, psi + r * tau + 0.5 * dr * tau * tau)
+            a, b = self.offset.station(t + tau, pose), self.nominal.station(t + tau, pose)
+            return a[0] - b[0], a[1] - b[1]
+
+        d0, dp, dm = delta(0.0), delta(h), delta(-h)
+        return ((d0[0], d0[1], 0.0), ((dp[0] - dm[0]) / (2 * h), (dp[1] - dm[1]) / (2 * h), 0.0),
+                ((dp[0] - 2 * d0[0] + dm[0]) / (h * h), (dp[1] - 2 * d0[1] + dm[1]) / (h * h), 0.0))
 
     def _law(self, k: int, inbox: Mapping[str, Any]) -> tuple[Vec3, int] | None:
         if self.law == "sync":
             est = inbox.get("est")
             if est is None:
                 return None
-            return sync_law(self.v, est.eta_s, est.e, est.e_dot_hat, est.eta_s_dot_hat, est.eta_m_dot_hat,
-                            est.eta_m_ddot_hat, self.g), est.origin_ns
+            e, edh, emd, emdd = est.e, est.e_dot_hat, est.eta_m_dot_hat, est.eta_m_ddot_hat
+            if self.offset is not self.nominal:  # watchdog breakaway: the estimates are on the old station
+                d, dd, ddd = self._shift(k * self.dt, est)
+                e = (e[0] - d[0], e[1] - d[1], e[2])
+                edh = (edh[0] - dd[0], edh[1] - dd[1], edh[2])
+                emd = (emd[0] + dd[0], emd[1] + dd[1], emd[2])
+                emdd = (emdd[0] + ddd[0], emdd[1] + ddd[1], emdd[2])
+            return sync_law(self.v, est.eta_s, e, edh, est.eta_s_dot_hat, emd, emdd, self.g), est.origin_ns
         if self.law == "full-state":
             sm, ss = inbox.get("state/main"), inbox.get("state/supply")
             if sm is None or ss is None:
@@ -243,7 +400,17 @@ class ControllerNode:
 
     def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
         t = k * self.dt
+        if self.first_k is None:
+            self.first_k = k
+        before = self.mode
+        self._watch(t, inbox)
+        if self.mode != ModeKind.BREAKAWAY and 0.0 <= self.breakaway_at <= t:
+            self._set(ModeKind.BREAKAWAY, "scheduled breakaway")
         res = self._law(k, inbox)
+        if res is None and self.first_k > 0:
+            # a restarted controller with nothing to go on stays silent: the plant holds the last command
+            # (and ramps it down if this lasts), which beats a zero command from nowhere
+            return []
         tau_cmd, origin = res if res is not None else (ZERO, 0)
         tau = saturate(tau_cmd, self.sat)
         self.last_tau = tau
@@ -251,12 +418,9 @@ class ControllerNode:
         out: list[tuple[str, Any]] = [
             ("cmd/supply", Command(t, self.service, self.seq, "supply", tau_cmd, tau, origin)),
         ]
-        mode = ModeKind.BREAKAWAY if 0.0 <= self.breakaway_at <= t else ModeKind.SYNCHRONIZED
-        if mode != self.mode or k % self.mode_every == 0:
-            reason = "scheduled breakaway" if mode == ModeKind.BREAKAWAY else ""
-            self.mode = mode
+        if self.mode != before or k % self.mode_every == 0:
             self.mode_seq += 1
-            out.append(("mode", Mode(t, self.service, self.mode_seq, int(mode), reason)))
+            out.append(("mode", Mode(t, self.service, self.mode_seq, int(self.mode), self.reason)))
         return out
 
 

@@ -77,8 +77,9 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any, Any, str]]] = {
         "omega_c": (NUM, 0.05, _pos, "must be > 0"),
         "omega_o": (NUM, 0.3, _pos, "must be > 0"),
         "max_meas_age_s": (NUM, 1.0, _pos, "must be > 0"),
-        "observer_init": (str, "first-fix", lambda s: s in ("zero", "first-fix"),
-                          "must be 'zero' (no a priori knowledge, as in the paper) or 'first-fix'"),
+        "observer_init": (str, "first-fix", lambda s: s in ("zero", "first-fix", "fit"),
+                          "must be 'zero' (no a priori knowledge, as in the paper), 'first-fix' or 'fit' "
+                          "(positions and velocities fitted to the first watchdog.reacquire_s of fixes)"),
     },
     "sensor": {
         "sigma_pos_m": (NUM, 0.0, _nonneg, "must be ≥ 0"),
@@ -102,6 +103,22 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any, Any, str]]] = {
         "at_s": (NUM, -1.0, None, ""),
         "to": ("vec2", [150.0, 150.0], None, "[x m, y m] final offset in the main ship's frame"),
         "duration_s": (NUM, 120.0, _pos, "must be > 0"),
+    },
+    # graceful degradation (shared/nodes.py); the defaults never act in a run without faults
+    "watchdog": {
+        "degraded_after_s": (NUM, 1.0, _pos, "must be > 0 (age of the newest measurement behind the "
+                             "controller's estimate beyond which it is DEGRADED)"),
+        "recover_after_s": (NUM, 2.0, _nonneg, "must be ≥ 0 (fresh this long → SYNCHRONIZED again)"),
+        "breakaway_after_s": (NUM, 15.0, _pos, "must be > 0 (that age beyond which it breaks away)"),
+        "breakaway": (bool, True, None, "true: the watchdog may order a breakaway"),
+        "cmd_hold_s": (NUM, 1.0, _nonneg, "must be ≥ 0 (plant: hold a stale command this long)"),
+        "cmd_ramp_s": (NUM, 5.0, _pos, "must be > 0 (plant: then ramp it to zero over this long)"),
+        "reject_older_than_s": (NUM, 5.0, _pos, "must be > 0 (inputs older than this at their put "
+                                "are dropped as stale)"),
+        "reacquire_s": (NUM, 1.0, _pos, "must be > 0 (a restarted observer fits this long of fixes "
+                        "before it estimates again)"),
+        "gate_m": (NUM, 10.0, _pos, "must be > 0 (a measured position that jumps further than this plus "
+                   "25 m/s × the time since the last one is rejected)"),
     },
 }
 PLAN_KEYS: dict[str, tuple[Any, Any, Any, str]] = {
@@ -169,6 +186,13 @@ class Scenario:
         )
 
 
+def _float(file: str, where: str, value: float) -> float:
+    try:  # TOML integers are unbounded in tomllib; float() of a huge one overflows
+        return float(value)
+    except OverflowError:
+        raise ScenarioError(file, where, f"number too large ({str(value)[:12]}…)") from None
+
+
 def _check(file: str, where: str, value: Any, spec: tuple[Any, Any, Any, str]) -> Any:
     typ, _default, check, why = spec
     if typ == "vec3" or typ == "vec2":
@@ -176,13 +200,13 @@ def _check(file: str, where: str, value: Any, spec: tuple[Any, Any, Any, str]) -
         if not (isinstance(value, list) and len(value) in ((n,) if typ == "vec3" else (0, n))
                 and all(isinstance(c, NUM) and not isinstance(c, bool) for c in value)):
             raise ScenarioError(file, where, f"expected a list of {n} numbers {why}".rstrip())
-        value = [float(c) for c in value]
+        value = [_float(file, where, c) for c in value]
         if not all(math.isfinite(c) for c in value):
             raise ScenarioError(file, where, "values must be finite")
     elif typ is NUM:
         if isinstance(value, bool) or not isinstance(value, NUM):
             raise ScenarioError(file, where, f"expected a number, got {type(value).__name__} {value!r}")
-        value = float(value)
+        value = _float(file, where, value)
         if not math.isfinite(value):
             raise ScenarioError(file, where, "must be finite")
     elif typ is int:
@@ -236,7 +260,10 @@ def _read(path: Path, depth: int = 0) -> dict[str, Any]:
             raise ScenarioError(file, "base", "expected a file name")
         if depth > 4:
             raise ScenarioError(file, "base", "bases nested too deep")
-        raw = _merge(_read(path.parent / base, depth + 1), {k: v for k, v in raw.items() if k != "base"})
+        bpath = path.parent / base
+        if not bpath.is_file():  # name the file that refers to it, not just the missing one
+            raise ScenarioError(file, "base", f"no such scenario file {str(bpath)!r}")
+        raw = _merge(_read(bpath, depth + 1), {k: v for k, v in raw.items() if k != "base"})
     return raw
 
 
@@ -250,6 +277,8 @@ def load_scenario(path: str | Path) -> Scenario:
     tables_known = set(SCHEMA) - {""} | {"faults"}
     top_raw = {k: v for k, v in raw.items() if not isinstance(v, dict | list) or k in top_spec}
     for k, v in raw.items():
+        if k in tables_known and k != "faults" and not isinstance(v, dict):
+            raise ScenarioError(file, k, f"expected a table [{k}], got {type(v).__name__} {v!r}")
         if isinstance(v, dict | list) and k not in tables_known and k not in top_spec:
             raise ScenarioError(file, k, f"unknown table (known: {', '.join(sorted(tables_known))})")
     top = _table(file, "", top_raw, top_spec)
@@ -265,6 +294,8 @@ def load_scenario(path: str | Path) -> Scenario:
     sraw = raw.get("sensor", {})
     for ship in ("main", "supply"):
         over = sraw.get(ship, {}) if isinstance(sraw, dict) else {}
+        if not isinstance(over, dict):
+            raise ScenarioError(file, f"sensor.{ship}", f"expected a table [sensor.{ship}], got {over!r}")
         t = _table(file, f"sensor.{ship}", _merge({k: v for k, v in sraw.items() if k not in ("main", "supply")},
                                                    over), SCHEMA["sensor"])
         sensors[ship] = SensorSpec(
@@ -286,6 +317,13 @@ def load_scenario(path: str | Path) -> Scenario:
     faults = raw.get("faults", [])
     if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
         raise ScenarioError(file, "faults", "expected an array of tables [[faults]]")
+    from shared.faults import load_faults
+
+    load_faults(faults, file=file)  # validated here, so a bad [[faults]] table fails at load
+    w = tables["watchdog"]
+    if w["breakaway_after_s"] <= w["degraded_after_s"]:
+        raise ScenarioError(file, "watchdog.breakaway_after_s",
+                            f"must be > watchdog.degraded_after_s ({w['degraded_after_s']:g})")
     rates = tables["rates"]
     ratio = rates["tick_hz"] / rates["sensor_hz"]
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:

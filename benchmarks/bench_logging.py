@@ -1,0 +1,227 @@
+"""Logging benchmarks: logger throughput, and reading a 1-hour recording (info, replay --rate 0).
+
+``python -m benchmarks.bench_logging [--messages N] [--hours H] [--quick]`` prints one JSON object:
+
+* ``logger``: a ``shipsync-logger`` process records N messages of about 300 bytes (``Estimate``
+  payloads) that one publisher process puts as fast as it can over loopback (``shared.bus.Writer`` with
+  congestion control BLOCK). Throughput is the count over the logger's receive-time span (MCAP
+  ``log_time``); loss is N minus what the MCAP holds, and the logger's own sequence audit must agree.
+  Targets: ≥ 100,000 msg/s, zero loss.
+* ``read``: a synthetic recording of H hours at the default rates of a lockstep run (10 Hz tick: both
+  ships' state, pose, measurement, command, the estimate, the clock tick and seven acks per tick,
+  health at 1 Hz), written in the ``shipsync sim`` layout. Timed: ``shipsync info`` (summary only),
+  ``shipsync info --verify`` (every message read, CRCs checked) and ``shipsync replay --rate 0`` to a
+  subscriber process that counts. Speed = recorded span / wall time; target ≥ 500×.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _estimate(seq: int) -> bytes:
+    from shared.contract import Estimate, encode
+
+    v = (1.0 + seq * 1e-3, -2.5, 0.125)
+    return encode(Estimate(stamp=seq * 1e-3, source="observer", seq=seq, e=v, eta_s=v, e_hat=v, e_dot_hat=v,
+                           eta_s_hat=v, eta_s_dot_hat=v, eta_m_hat=v, eta_m_dot_hat=v, eta_m_ddot_hat=v,
+                           meas_age_s=0.05, origin_ns=1_700_000_000_000_000_000 + seq))
+
+
+_PUBLISHER = r"""
+import sys, time
+sys.path.insert(0, {root!r})
+from benchmarks.bench_logging import _estimate
+from shared.bus import AliveWatcher, HEADER, BusOptions, open_session
+n, run_id, port = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+opts = BusOptions(run_id=run_id, connect=(f"tcp/127.0.0.1:{{port}}",), listen=("tcp/127.0.0.1:0",))
+payloads = [_estimate(i) for i in range(1, 1001)]
+with open_session(opts) as s:
+    w = AliveWatcher(s, run_id)
+    if w.wait_for(["logger"], 20):
+        sys.exit("logger never came up")
+    import zenoh
+    # batching on (no express): the publisher must not be what limits the rate
+    pub = s.declare_publisher(f"shipsync/{{run_id}}/est", congestion_control=zenoh.CongestionControl.BLOCK)
+    pack = HEADER.pack
+    t0 = time.perf_counter()
+    for i in range(1, n + 1):
+        pub.put(payloads[i % 1000], attachment=pack(i, i, 0))
+    dt = time.perf_counter() - t0
+    print(f"{{n / dt:.0f}}", flush=True)
+    time.sleep(0.5)
+    pub.undeclare()
+    w.close()
+"""
+
+_COUNTER = r"""
+import sys, time, threading
+sys.path.insert(0, {root!r})
+import zenoh
+from shared.bus import BusOptions, open_session
+run_id, port, expect = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+opts = BusOptions(run_id=run_id, listen=(f"tcp/127.0.0.1:{{port}}",), connect=())
+n = 0
+done = threading.Event()
+def cb(_s):
+    global n
+    n += 1
+    if n >= expect:
+        done.set()
+with open_session(opts) as s:
+    sub = s.declare_subscriber(f"shipsync/{{run_id}}/**", zenoh.handlers.Callback(cb, indirect=False))
+    print("ready", flush=True)
+    done.wait(float(sys.argv[4]))
+    sub.undeclare()
+print(n, flush=True)
+"""
+
+
+def bench_logger(n: int, tmp: Path) -> dict[str, Any]:
+    from shared import mcaplog
+
+    port = _free_port()
+    run_id = f"bench-{os.getpid()}"
+    out = tmp / "logger"
+    logger = subprocess.Popen([PY, "-m", "services.logger", "--out", str(out), "--run-id", run_id,
+                               "--listen", f"tcp/127.0.0.1:{port}", "--health-hz", "0"],
+                              cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    pub = None
+    try:
+        assert logger.stderr is not None
+        line = logger.stderr.readline()
+        if "recording" not in line:
+            raise RuntimeError(f"logger did not start: {line!r}")
+        pub = subprocess.Popen([PY, "-c", _PUBLISHER.format(root=str(ROOT)), str(n), run_id, str(port)],
+                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        pub_rate = float(pub.communicate(timeout=600)[0].strip() or 0)
+        # the logger may still be draining its queue: wait until the count stops growing
+        time.sleep(1.0)
+        logger.send_signal(signal.SIGTERM)
+        logger.wait(timeout=600)
+    finally:
+        for p in (pub, logger):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    with mcaplog.open_recording(out / "run.mcap") as rec:
+        est = next(c for c in rec.channels.values() if c.suffix == "est")
+        times = [lt for cid, _s, _d, lt, _p in rec.iter_raw() if cid == est.id]
+        audit = (rec.audit() or {}).get("est", {})
+    span = (times[-1] - times[0]) / 1e9 if len(times) > 1 else float("nan")
+    return {
+        "messages": n, "payload_bytes": len(_estimate(1)), "recorded": len(times), "lost": n - len(times),
+        "audit_missing": audit.get("missing"), "publisher_msg_per_s": round(pub_rate),
+        "logger_msg_per_s": round((len(times) - 1) / span) if span == span and span > 0 else None,
+        "target_msg_per_s": 100_000, "file_bytes": (out / "run.mcap").stat().st_size,
+    }
+
+
+def synthetic_recording(path: Path, hours: float) -> int:
+    """A lockstep-like recording of ``hours`` at 10 Hz; returns the message count."""
+    from shared import contract as c
+    from shared.mcaplog import RunWriter
+
+    ticks = round(hours * 3600 * 10)
+    n = 0
+    stepped = c.STEPPED
+    with RunWriter(path, run_id="bench", scenario_name="synthetic", seed=0, writer="shipsync-sim",
+                   time_base="sim") as w:
+        for k in range(ticks + 1):
+            t = k * 0.1
+            ns = round(t * 1e9)
+            s = k + 1
+            msgs: list[tuple[str, Any]] = [("clock/tick", c.Tick(t, "clock", s, k))]
+            for ship in c.SHIPS:
+                st = c.ShipState(t, f"plant-{ship}", s, ship, (t, 50.0, 0.01), (2.5, 0.0, 0.0))
+                msgs += [(f"state/{ship}", st), (f"pose/{ship}", c.pose_of(st)),
+                         (f"meas/{ship}", c.Measurement(t, f"sensor-{ship}", s, ship, (t, 50.1, 0.0))),
+                         (f"cmd/{ship}", c.Command(t, "helm", s, ship, (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)))]
+            v = (0.1, 0.2, 0.0)
+            msgs.append(("est", c.Estimate(t, "observer", s, v, v, v, v, v, v, v, v, v)))
+            msgs += [(f"clock/ack/{svc}", c.Ack(t, svc, s, k, svc)) for svc in stepped]
+            if k % 10 == 0:
+                msgs += [(f"health/{svc}", c.Health(t, svc, k // 10 + 1, svc, rate_hz=10.0)) for svc in stepped]
+            for suffix, m in msgs:
+                kind = c.kind_for_suffix(suffix)
+                data = m.SerializeToString() if kind == c.POSE_KIND else c.encode(m)
+                w.write(suffix, kind, data, log_time_ns=ns, publish_time_ns=ns,
+                        sequence=None if kind == c.POSE_KIND else m.seq)
+                n += 1
+    return n
+
+
+def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
+    path = tmp / "hour.mcap"
+    t0 = time.perf_counter()
+    n = synthetic_recording(path, hours)
+    write_s = time.perf_counter() - t0
+    span = hours * 3600
+    res: dict[str, Any] = {"recorded_s": span, "messages": n, "file_bytes": path.stat().st_size,
+                           "write_s": round(write_s, 3), "target_x": 500}
+    for name, extra in (("info", []), ("info_verify", ["--verify"])):
+        t0 = time.perf_counter()
+        subprocess.run([PY, "-m", "services.cli", "info", str(path), "--json", *extra], cwd=ROOT, check=True,
+                       stdout=subprocess.DEVNULL)
+        dt = time.perf_counter() - t0
+        res[name] = {"wall_s": round(dt, 3), "speed_x": round(span / dt)}
+    port = _free_port()
+    run_id = f"bench-replay-{os.getpid()}"
+    counter = subprocess.Popen([PY, "-c", _COUNTER.format(root=str(ROOT)), run_id, str(port), str(n), "600"],
+                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert counter.stdout is not None
+        counter.stdout.readline()
+        t0 = time.perf_counter()
+        rp = subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", "0", "--json", "--no-progress",
+                             "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"],
+                            cwd=ROOT, check=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        dt = time.perf_counter() - t0
+        got = int(counter.communicate(timeout=600)[0].strip() or 0)
+    finally:
+        if counter.poll() is None:
+            counter.kill()
+            counter.wait()
+    stats = json.loads(rp.stdout)
+    res["replay_rate0"] = {"wall_s": round(dt, 3), "speed_x": round(span / dt), "published": stats["messages"],
+                           "received": got, "publish_loop_s": round(stats["wall_s"], 3)}
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--messages", type=int, default=1_000_000, help="logger benchmark message count")
+    ap.add_argument("--hours", type=float, default=1.0, help="synthetic recording length")
+    ap.add_argument("--quick", action="store_true", help="100k messages and 0.1 h, for a smoke run")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.messages, args.hours = 100_000, 0.1
+    with tempfile.TemporaryDirectory(prefix="bench-logging-") as d:
+        tmp = Path(d)
+        out = {"logger": bench_logger(args.messages, tmp), "read": bench_read(args.hours, tmp)}
+    json.dump(out, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,502 @@
+"""``make bench``: run every benchmark that exists and write ``docs/BENCHMARKS.md``.
+
+Each ``benchmarks/bench_*.py`` runs as its own process (one at a time, with a timeout) and prints one
+JSON object; this collects them, names the machine, and lays out every figure next to its target
+(meets / misses / not measured). A benchmark that is missing, fails or times out is listed as not
+measured with the reason; nothing is filled in.
+
+``python -m benchmarks.run --out docs/BENCHMARKS.md [--quick] [--only sim,dora]``;
+``--render results.json`` re-renders a previous run's raw results without measuring again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from benchmarks import ROOT
+
+RESULTS = ROOT / "runs" / "bench" / "results.json"
+
+
+@dataclass(frozen=True, slots=True)
+class Bench:
+    name: str
+    module: str
+    title: str
+    timeout_s: float
+    args: tuple[str, ...] = ()
+
+
+BENCHES: tuple[Bench, ...] = (
+    Bench("sim", "bench_sim", "In one process: `shipsync sim`", 600),
+    Bench("bus", "bench_bus", "The bus limit, lockstep and real time", 900),
+    Bench("dora", "bench_dora", "The peer: dora-rs, and start-up", 900),
+    Bench("logging", "bench_logging", "Logging and replay", 600),
+    Bench("view", "bench_view", "Viewing a recording", 600),
+)
+BUDGET_S = 20 * 60
+
+
+# --------------------------------------------------------------------------------------------
+# the machine
+# --------------------------------------------------------------------------------------------
+
+def _read(path: str) -> str:
+    try:
+        return Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def machine() -> dict[str, Any]:
+    cpu = next((ln.split(":", 1)[1].strip() for ln in _read("/proc/cpuinfo").splitlines()
+                if ln.startswith("model name")), platform.processor() or "unknown")
+    mem_kb = next((int(ln.split()[1]) for ln in _read("/proc/meminfo").splitlines() if ln.startswith("MemTotal")), 0)
+    osname = next((ln.split("=", 1)[1].strip().strip('"') for ln in _read("/etc/os-release").splitlines()
+                   if ln.startswith("PRETTY_NAME=")), platform.system())
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 0
+    dora_py = ROOT / "benchmarks" / ".venv-dora" / "lib"
+    dora_v = "not installed"
+    for d in dora_py.glob("python*/site-packages/dora_rs-*.dist-info"):
+        dora_v = d.name.removesuffix(".dist-info").split("-")[1]
+    pkgs = {d: _version(d) for d in ("shipsync", "eclipse-zenoh", "numpy", "scipy", "protobuf", "mcap",
+                                     "rerun-sdk")}
+    pkgs["dora-rs (benchmark venv)"] = dora_v
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable,
+        "memory_gib": round(mem_kb / 2**20, 1), "os": f"{osname} ({platform.release()})",
+        "python": platform.python_version(), "packages": pkgs, "git": _git(),
+    }
+
+
+def _git() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return f"{head}{' + uncommitted changes' if dirty else ''}" if head else "unknown"
+
+
+def loadavg() -> str:
+    return " ".join(_read("/proc/loadavg").split()[:3]) or "unknown"
+
+
+# --------------------------------------------------------------------------------------------
+# running
+# --------------------------------------------------------------------------------------------
+
+def last_json(text: str) -> Any:
+    """The JSON object a benchmark printed: the whole stdout, or else its last line that parses."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        pass
+    for line in reversed(text.strip().splitlines()):
+        line = line.strip()
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except json.JSONDecodeError:
+                continue
+    raise ValueError("no JSON object on stdout")
+
+
+def run_bench(b: Bench, quick: bool) -> dict[str, Any]:
+    path = ROOT / "benchmarks" / f"{b.module}.py"
+    if not path.exists():
+        return {"status": "missing", "reason": f"`benchmarks/{b.module}.py` is not written yet"}
+    argv = [sys.executable, "-m", f"benchmarks.{b.module}", *b.args]
+    if quick:
+        helptext = subprocess.run([*argv, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60).stdout
+        if "--quick" in helptext:
+            argv.append("--quick")
+    print(f"bench: {shlex.join(argv[1:])} (timeout {b.timeout_s:g} s, load {loadavg()})", file=sys.stderr,
+          flush=True)
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=b.timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"status": "timeout", "reason": f"did not finish within {b.timeout_s:g} s",
+                "wall_s": time.perf_counter() - t0, "command": shlex.join(argv[1:])}
+    wall = time.perf_counter() - t0
+    base = {"wall_s": wall, "command": shlex.join(argv[1:]), "stderr_tail": p.stderr.strip().splitlines()[-8:]}
+    if p.returncode != 0:
+        tail = p.stderr.strip().splitlines()[-1:] or ["(no output)"]
+        return {**base, "status": "failed", "reason": f"exit code {p.returncode}: {tail[0][:300]}"}
+    try:
+        data = last_json(p.stdout)
+    except ValueError as exc:
+        return {**base, "status": "failed", "reason": str(exc)}
+    return {**base, "status": "ok", "data": data}
+
+
+# --------------------------------------------------------------------------------------------
+# rendering
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Figure:
+    what: str
+    measured: str
+    target: str
+    verdict: str  # "meets", "misses", "not measured"
+    where: str = ""
+
+
+@dataclass
+class Section:
+    title: str
+    body: list[str] = field(default_factory=list)
+    figures: list[Figure] = field(default_factory=list)
+
+
+def f3(x: Any, unit: str = "") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int):
+        s = f"{x:,}"
+    elif abs(x) >= 1000:
+        s = f"{x:,.0f}"
+    elif abs(x) >= 10:
+        s = f"{x:.1f}"
+    elif abs(x) >= 0.1:
+        s = f"{x:.2f}"
+    else:
+        s = f"{x:.3g}"
+    return f"{s} {unit}".rstrip() if unit else s
+
+
+def verdict(ok: bool | None) -> str:
+    return "not measured" if ok is None else ("meets" if ok else "misses")
+
+
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return [*out, ""]
+
+
+def num(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def render_sim(d: dict[str, Any]) -> Section:
+    s = Section("In one process: `shipsync sim`")
+    ss, ref, cli = d["shipsync"], d["numpy_reference"], d["cli"]
+    reps = d["repeats"]
+    s.body += [
+        f"`scenarios/paper.toml` ({d['duration_s']:g} s simulated at {d['tick_hz']:g} Hz), "
+        f"{reps} runs each, interleaved; the loop of `services.sim.simulate` as `shipsync sim` runs it "
+        "(real-time factor = simulated seconds / loop wall time).", "",
+    ]
+    s.body += table(["run", "real-time factor (median)", "µs per tick", "runs"], [
+        ["with MCAP (the default)", f3(ss["rtf_mcap_median"], "×"), f3(ss["us_per_tick_mcap"]),
+         ", ".join(f3(x) for x in ss["rtf_mcap"])],
+        ["without MCAP (`--no-mcap`)", f3(ss["rtf_no_mcap_median"], "×"), f3(ss["us_per_tick_no_mcap"]),
+         ", ".join(f3(x) for x in ss["rtf_no_mcap"])],
+        ["whole `shipsync sim --quiet --no-report` command", f3(cli["rtf_end_to_end_median"], "×"),
+         "", f"process wall {f3(cli['process_wall_median_s'], 's')} incl. interpreter start and imports"],
+    ])
+    s.body += [f"Writing the MCAP costs {f3(ss['mcap_cost_ratio'], '×')} the loop without it "
+               f"({f3(ss.get('mcap_bytes'))} bytes written).", ""]
+    agree = ref.get("agreement", {})
+    worst = max(agree.values()) if agree else None
+    s.body += [
+        f"**Against the numpy reference** (`benchmarks/bench_sim.py:NumpyLoop`: numpy 3×3 matrices, "
+        f"`np.linalg.solve`, (1), (6), (7)–(11), RK4, same tick pipeline), {ref['duration_s']:g} s of "
+        f"`paper`, {len(ref['speedup'])} pairs run back to back:", "",
+    ]
+    s.body += table(["", "real-time factor (median)", "µs per tick"], [
+        ["numpy reference", f3(ref["rtf_numpy_median"], "×"), f3(ref["us_per_tick_numpy"])],
+        ["shipsync", f3(ref["rtf_shipsync_median"], "×"), ""],
+        ["**shipsync / numpy**", f"**{f3(ref['speedup_median'], '×')}**",
+         "per pair: " + ", ".join(f3(x) for x in ref["speedup"])],
+    ])
+    s.body += [f"Same trajectory: the largest difference of final error, final heading error, minimum "
+               f"separation and observer error between the two is {f3(worst)} (round-off), so the "
+               "reference does the same work.", ""]
+    sc = d["scaling"]
+    s.body += ["**Scaling** (without MCAP; best of 3 runs, the least disturbed by other work on the machine):", ""]
+    s.body += table(["simulated s", "ticks", "wall s", "µs per tick", "real-time factor"], [
+        [f3(r["duration_s"]), f3(r["ticks"]), f3(r["wall_s"]), f3(r["us_per_tick"]), f3(r["rtf"], "×")]
+        for r in sc["by_length"]])
+    s.body += table(["tick rate Hz", "ticks", "wall s", "µs per tick", "real-time factor", "final error m"], [
+        [f3(r["tick_hz"]), f3(r["ticks"]), f3(r["wall_s"]), f3(r["us_per_tick"]), f3(r["rtf"], "×"),
+         f3(r["final_error_xy_m"])] for r in sc["by_rate"]])
+    if "lockstep" in sc:
+        s.body += ["Lockstep (`shipsync up --clock lockstep --no-logger --viewer none`, every service its own "
+                   "process; best of 3; wall from the start tick to the last acknowledgement):", ""]
+        s.body += table(["simulated s", "tick Hz", "ticks", "wall s", "ms per tick", "real-time factor"], [
+            [f3(r["duration_s"]), f3(r["tick_hz"]), f3(r["ticks"]), f3(r["wall_s"]), f3(r["ms_per_tick"]),
+             f3(r["rtf"], "×")] if "error" not in r else
+            [f3(r["duration_s"]), f3(r["tick_hz"]), "failed", r["error"], "", ""] for r in sc["lockstep"]])
+    s.figures.append(Figure("`shipsync sim` on paper, real-time factor (default, with MCAP)",
+                            f3(ss["rtf_mcap_median"], "×"), "≥ 1,000×",
+                            verdict(ss["rtf_mcap_median"] >= 1000), "sim"))
+    s.figures.append(Figure("`shipsync sim --no-mcap` on paper, real-time factor",
+                            f3(ss["rtf_no_mcap_median"], "×"), "≥ 1,000×",
+                            verdict(ss["rtf_no_mcap_median"] >= 1000), "sim"))
+    s.figures.append(Figure("shipsync / straightforward numpy, same loop", f3(ref["speedup_median"], "×"),
+                            "(context: the issue puts numpy at ~30×)", "info", "sim"))
+    return s
+
+
+def render_dora(d: dict[str, Any]) -> Section:
+    s = Section("The peer: dora-rs, and start-up")
+    hz = d["hz"]
+    sm = d.get("summary", {})
+    sh, do, ra = sm.get("shipsync", {}), sm.get("dora", {}), sm.get("ratios", {})
+    s.body += [
+        f"The same seven processes (two plants, two sensors, observer, controller, helm, the very same "
+        f"`shared.nodes` components and protobuf payloads) at {hz:g} Hz, once over shipsync's Zenoh services "
+        f"and once as dora-rs {d['dora_version']} Python nodes (`dora run`); {d['rounds']} rounds of "
+        f"{d['seconds_per_run']:g} s each, alternating; the first {d['warmup_dropped_s']:g} s of every dora "
+        "run are dropped (node start-up), shipsync's figures are over the whole run.",
+        "Latency: measurement (stamped by the sensor) → the supply ship's plant applies the command. "
+        "Period jitter: |Δt − period| between consecutive measurements of the supply ship's sensor; "
+        "overruns: gaps > 1.5 periods.", "",
+    ]
+    if d.get("dora_unavailable"):
+        s.body += [f"**dora could not run here:** {d['dora_unavailable']}", ""]
+    rows = []
+    for label, key in (("latency p50 ms", "latency_p50_ms"), ("latency p99 ms", "latency_p99_ms"),
+                       ("period jitter p50 ms", "period_jitter_p50_ms"),
+                       ("period jitter p99 ms", "period_jitter_p99_ms"),
+                       ("period jitter max ms", "period_jitter_max_ms"), ("overruns per run", "overruns"),
+                       ("CPU s per run s, all processes incl. start-up", "cpu_s_per_s")):
+        rows.append([label, f3(sh.get(key)), f3(do.get(key))])
+    s.body += table(["median over rounds", "shipsync", "dora-rs"], rows)
+    s.body += table(["ratio dora / shipsync (median of per-round ratios; > 1: shipsync better)", "value"], [
+        [k.replace("dora_over_shipsync_", ""), f3(v)] for k, v in ra.items()])
+    per = d.get("per_round", [])
+    if per:
+        s.body += ["Per round (shipsync services' own lateness p99 vs. their absolute deadlines, and overruns):", ""]
+        rows = []
+        for i, r in enumerate(per, 1):
+            srow = r["shipsync"]
+            late = srow.get("lateness_p99_ms", {})
+            rows.append([str(i), f3(srow["latency_p50_ms"]), f3(srow["latency_p99_ms"]),
+                         f3(max(late.values()) if late else None), f3(sum(srow.get("overruns", {}).values())),
+                         f3(r.get("dora", {}).get("latency_p50_ms")), f3(r.get("dora", {}).get("latency_p99_ms")),
+                         f3(r.get("dora", {}).get("discarded_events"))])
+        s.body += table(["round", "shipsync lat p50", "shipsync lat p99", "worst service lateness p99",
+                         "shipsync overruns (all services)", "dora lat p50", "dora lat p99",
+                         "dora discarded events"], rows)
+    up = d.get("startup")
+    if up:
+        s.body += [f"**Start-up**, launch → the first control step (the first `cmd/supply` seen by a Zenoh "
+                   f"subscriber of the benchmark), {up.get('runs', 0)} runs each:", ""]
+        s.body += table(["", "first control step (median)", "all services alive (median)", "runs"], [
+            ["`shipsync up` (logger and viewer bridge too)", f3(up.get("shipsync_up_s"), "s"),
+             f3(up.get("shipsync_up_alive_s"), "s"), ", ".join(f3(x) for x in up.get("shipsync_up_runs_s", []))],
+            ["`shipsync up --no-logger --viewer none`", f3(up.get("shipsync_up_minimal_s"), "s"),
+             f3(up.get("shipsync_up_minimal_alive_s"), "s"),
+             ", ".join(f3(x) for x in up.get("shipsync_up_minimal_runs_s", []))],
+            ["`dora run` (first command applied by the supply ship's plant)", f3(do.get("startup_s"), "s"), "",
+             "median of the rounds above"],
+        ])
+        if up.get("failures"):
+            s.body += [f"Start-up runs that failed: {up['failures']}", ""]
+    lat_ok = None
+    if num(ra.get("dora_over_shipsync_latency_p99")) is not None:
+        lat_ok = ra["dora_over_shipsync_latency_p99"] >= 1.0 and ra.get("dora_over_shipsync_latency_p50", 0) >= 1.0
+    jit_ok = (ra["dora_over_shipsync_period_jitter_p99"] >= 1.0
+              if num(ra.get("dora_over_shipsync_period_jitter_p99")) is not None else None)
+    s.figures.append(Figure(f"latency vs dora-rs at {hz:g} Hz (p50, p99)",
+                            f"shipsync {f3(sh.get('latency_p50_ms'))} / {f3(sh.get('latency_p99_ms'))} ms, "
+                            f"dora {f3(do.get('latency_p50_ms'))} / {f3(do.get('latency_p99_ms'))} ms",
+                            "shipsync ≤ dora", verdict(lat_ok), "dora"))
+    s.figures.append(Figure(f"period jitter vs dora-rs at {hz:g} Hz (p99)",
+                            f"shipsync {f3(sh.get('period_jitter_p99_ms'))} ms, "
+                            f"dora {f3(do.get('period_jitter_p99_ms'))} ms",
+                            "shipsync ≤ dora", verdict(jit_ok), "dora"))
+    s.figures.append(Figure(f"real time {hz:g} Hz, measurement → thrust latency p99 (in the dora rounds)",
+                            f3(sh.get("latency_p99_ms"), "ms"), "≤ 2 ms",
+                            verdict(sh["latency_p99_ms"] <= 2.0 if num(sh.get("latency_p99_ms")) else None),
+                            "dora"))
+    if up:
+        v = num(up.get("shipsync_up_s"))
+        s.figures.append(Figure("`shipsync up` to the first control step", f3(v, "s"), "≤ 1 s",
+                                verdict(v <= 1.0 if v is not None else None), "dora"))
+        v = num(up.get("shipsync_up_minimal_s"))
+        s.figures.append(Figure("`shipsync up --no-logger --viewer none` to the first control step", f3(v, "s"),
+                                "≤ 1 s", verdict(v <= 1.0 if v is not None else None), "dora"))
+    return s
+
+
+def render_logging(d: dict[str, Any]) -> Section:
+    s = Section("Logging and replay")
+    lg, rd = d["logger"], d["read"]
+    s.body += table(["logger", "value"], [[k, f3(v)] for k, v in lg.items()])
+    rows = [[k, f3(v.get("wall_s"), "s"), f3(v.get("speed_x"), "×")] for k, v in rd.items() if isinstance(v, dict)]
+    s.body += [f"Reading a {f3(rd['recorded_s'] / 3600)}-hour recording ({f3(rd['messages'])} messages, "
+               f"{f3(rd['file_bytes'])} bytes):", ""]
+    s.body += table(["command", "wall", "speed (recorded span / wall)"], rows)
+    rate, lost = num(lg.get("logger_msg_per_s")), lg.get("lost")
+    s.figures.append(Figure("logger throughput, loss", f"{f3(rate, 'msg/s')}, lost {f3(lost)}",
+                            "≥ 100,000 msg/s, zero loss",
+                            verdict(None if rate is None else rate >= 100_000 and lost == 0), "logging"))
+    for name in ("info", "replay_rate0"):
+        v = rd.get(name, {})
+        x = num(v.get("speed_x"))
+        s.figures.append(Figure(f"`{name.replace('_rate0', ' --rate 0')}` on a 1-hour recording", f3(x, "×"),
+                                "≥ 500×", verdict(None if x is None else x >= 500), "logging"))
+    return s
+
+
+def render_generic(title: str, d: Any) -> Section:
+    s = Section(title)
+    flat: list[list[str]] = []
+
+    def walk(prefix: str, v: Any) -> None:
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), x)
+        elif isinstance(v, list) and v and all(num(x) is not None for x in v):
+            flat.append([prefix, f"{len(v)} values, median {f3(sorted(v)[len(v) // 2])}"])
+        elif isinstance(v, list):
+            for i, x in enumerate(v[:20]):
+                walk(f"{prefix}[{i}]", x)
+        else:
+            flat.append([prefix, f3(v) if num(v) is not None or isinstance(v, bool) else str(v)])
+
+    walk("", d)
+    s.body += ["(raw figures as the benchmark printed them)", ""]
+    s.body += table(["figure", "value"], flat[:200])
+    return s
+
+
+RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
+    "sim": render_sim, "dora": render_dora, "logging": render_logging,
+}
+# figures each benchmark is expected to give, listed as not measured when it does not
+EXPECTED: dict[str, list[tuple[str, str]]] = {
+    "sim": [("`shipsync sim` on paper, real-time factor (default, with MCAP)", "≥ 1,000×")],
+    "bus": [("lockstep tick / Zenoh round trip", "≤ 2×"),
+            ("real time 100 Hz, period jitter p99", "≤ 0.5 ms"),
+            ("real time 100 Hz, measurement → thrust latency p99", "≤ 2 ms"),
+            ("real time 100 Hz, overruns", "0")],
+    "dora": [("latency and jitter vs dora-rs", "shipsync ≤ dora"),
+             ("`shipsync up` to the first control step", "≤ 1 s")],
+    "logging": [("logger throughput, loss", "≥ 100,000 msg/s, zero loss"),
+                ("`info` / `replay --rate 0` on a 1-hour recording", "≥ 500×")],
+    "view": [("`shipsync view` on a 1-hour recording", "≥ 200×")],
+}
+
+
+def render(results: dict[str, Any]) -> str:
+    m = results["machine"]
+    sections: list[Section] = []
+    for b in BENCHES:
+        r = results["benches"].get(b.name, {"status": "skipped", "reason": "not run (--only)"})
+        if r["status"] == "ok":
+            try:
+                sec = RENDERERS[b.name](r["data"]) if b.name in RENDERERS else render_generic(b.title, r["data"])
+            except (KeyError, TypeError, ValueError, AttributeError) as exc:
+                sec = render_generic(b.title, r["data"])
+                sec.body.insert(0, f"(the report does not know this output's layout: {type(exc).__name__} {exc})")
+            sec.title = b.title
+            sec.body.append(f"Command: `{r['command']}`, {f3(r['wall_s'], 's')} wall.")
+            sec.body.append("")
+            if not sec.figures:
+                sec.figures = [Figure(w, "see below", t, "not measured", b.name) for w, t in EXPECTED.get(b.name, [])]
+                for f in sec.figures:
+                    f.measured = "not extracted: see the section"
+        else:
+            sec = Section(b.title, [f"**Not measured**: {r['reason']}.", ""])
+            if r.get("stderr_tail"):
+                sec.body += ["```", *r["stderr_tail"], "```", ""]
+            sec.figures = [Figure(w, "—", t, "not measured", b.name) for w, t in EXPECTED.get(b.name, [])]
+        sections.append(sec)
+
+    lines = [
+        "# Benchmarks", "",
+        "Generated by `make bench` (`python -m benchmarks.run --out docs/BENCHMARKS.md`); do not edit by hand.",
+        "The machine is shared and noisy: absolute times drift from run to run, so every comparison is a ratio",
+        "of two things measured side by side in the same run. Medians over the runs stated in each section.", "",
+        "## Machine", "",
+        f"- date: {results['date']}",
+        f"- command: `{results['command']}` ({f3(results['wall_s'], 's')} in all"
+        f"{'' if results['wall_s'] <= BUDGET_S else ', over the 20-minute budget'})",
+        f"- CPU: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), {m['memory_gib']} GiB memory",
+        f"- OS: {m['os']}; Python {m['python']}",
+        "- packages: " + ", ".join(f"{k} {v}" for k, v in m["packages"].items()),
+        f"- source: {m['git']}",
+        f"- load average at start / end: {results['load_start']} / {results['load_end']} "
+        "(other work on the machine shows here)", "",
+        "## Targets", "",
+    ]
+    rows = [[f.what, f.measured, f.target, f"**{f.verdict}**" if f.verdict in ("meets", "misses") else f.verdict]
+            for sec in sections for f in sec.figures]
+    lines += table(["figure", "measured", "target", "verdict"], rows)
+    for sec in sections:
+        lines += [f"## {sec.title}", "", *sec.body]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "BENCHMARKS.md", help="the Markdown report")
+    p.add_argument("--quick", action="store_true", help="pass --quick to every benchmark that takes it")
+    p.add_argument("--only", default="", help="comma-separated benchmark names (default: all)")
+    p.add_argument("--render", type=Path, help="re-render from a previous run's results.json, measure nothing")
+    p.add_argument("--results", type=Path, default=RESULTS, help=f"where to keep the raw results (default {RESULTS})")
+    a = p.parse_args(argv)
+    if a.render:
+        results = json.loads(a.render.read_text())
+    else:
+        only = {x.strip() for x in a.only.split(",") if x.strip()}
+        unknown = only - {b.name for b in BENCHES}
+        if unknown:
+            p.error(f"--only: unknown benchmark(s) {', '.join(sorted(unknown))}")
+        cmd = "python -m benchmarks.run " + shlex.join(argv if argv is not None else sys.argv[1:])
+        results = {"date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"), "command": cmd.strip(),
+                   "machine": machine(), "load_start": loadavg(), "benches": {}}
+        t0 = time.perf_counter()
+        for b in BENCHES:
+            if only and b.name not in only:
+                continue
+            results["benches"][b.name] = run_bench(b, a.quick)
+            print(f"bench: {b.name}: {results['benches'][b.name]['status']}", file=sys.stderr, flush=True)
+        results["wall_s"] = time.perf_counter() - t0
+        results["load_end"] = loadavg()
+        results["machine"]["packages"]["dora-rs (benchmark venv)"] = machine()["packages"]["dora-rs (benchmark venv)"]
+        a.results.parent.mkdir(parents=True, exist_ok=True)
+        a.results.write_text(json.dumps(results, indent=1) + "\n")
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(render(results), encoding="utf-8")
+    print(f"wrote {a.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

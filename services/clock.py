@@ -1,0 +1,111 @@
+"""Clock: the lockstep master (and, with ``--clock realtime``, the start master of a real-time run).
+
+Lockstep: waits until every stepped service and every ``--wait-for`` listener holds its liveliness token,
+then publishes ``clock/tick`` (``Tick k`` with the ``(key, seq)`` acknowledged for tick ``k-1``) and
+advances when every stepped service acknowledged on ``clock/ack/{service}``; ends with ``Tick(stop)``.
+Subscribes ``clock/ack/*`` and the liveliness of ``alive/*``; publishes ``clock/tick``,
+``health/clock`` (``latency`` fields = tick round time) and the liveliness token ``alive/clock``.
+
+Real time: waits for the same services, announces the run's epoch on ``clock/tick`` and stays until
+the run's end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from shared.bus import add_bus_arguments, bus_options
+from shared.contract import SERVICES, STEPPED
+from shared.errors import UserError
+from shared.lockstep import Clock, ClockOptions, default_log
+from shared.runtime import CLOCKS, LockstepError, StopFlag, exit_with_parent, service_parser
+
+
+def _names(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    for n in names:
+        if not n or any(c in n for c in "/*$?#"):
+            raise argparse.ArgumentTypeError(f"service name {n!r} is not valid in a key")
+    return names
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be ≥ 0")
+    return v
+
+
+def _inputs_of(sc: Any, stepped: tuple[str, ...]) -> frozenset[str]:
+    """The keys the stepped services read: only puts on those need to be waited for."""
+    from shared.nodes import build_node
+
+    return frozenset(i for s in stepped for i in build_node(s, sc).inputs)
+
+
+def main(args: argparse.Namespace) -> int:
+    from shared.scenario import load_scenario
+
+    exit_with_parent()
+    try:
+        sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
+        unknown = [s for s in args.stepped if s not in STEPPED]
+        if unknown:
+            raise UserError(f"--stepped: unknown service {', '.join(unknown)} (known: {', '.join(STEPPED)})")
+        opts = ClockOptions(
+            last_tick=sc.steps, dt=sc.dt, stepped=args.stepped, wait_for=args.wait_for,
+            alive_timeout_s=args.alive_timeout, ack_timeout_s=args.ack_timeout,
+            max_speed=0.0 if args.clock == "lockstep" and args.speed is None else (args.speed or 1.0),
+            health_every=max(1, round(sc.tick_hz / sc.health_hz)),
+            relevant=_inputs_of(sc, args.stepped) if args.clock == "lockstep" else None,
+            rejoin_timeout_s=args.rejoin_timeout,
+        )
+        stop = StopFlag()
+        clock = Clock(bus_options(args, service="clock"), opts, stop, default_log)
+        lockstep = args.clock == "lockstep"
+        code = clock.run_lockstep() if lockstep else clock.run_realtime(sc.duration_s, opts.max_speed)
+        return 128 + stop.signum if code == 0 and stop.signum is not None else code
+    except UserError as exc:
+        print(f"shipsync-clock: error: {exc}", file=sys.stderr)
+        return 2
+    except LockstepError as exc:
+        print(f"shipsync-clock: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = service_parser(__doc__, "shipsync-clock")
+    parser.add_argument("--scenario", default="scenarios/paper.toml", metavar="PATH",
+                        help="scenario file: tick rate and duration (default scenarios/paper.toml)")
+    parser.add_argument("--clock", choices=CLOCKS, default="lockstep", help="default lockstep")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="sim seconds (default: the scenario's duration_s)")
+    parser.add_argument("--speed", type=_nonneg, default=None, metavar="X",
+                        help="lockstep: at most X sim seconds per wall second (default: as fast as it "
+                             "goes); real time: the time scale (default 1)")
+    parser.add_argument("--wait-for", type=_names, default=(), metavar="A,B",
+                        help=f"listeners to wait for before tick 0, e.g. logger,viewer (known: "
+                             f"{', '.join(s for s in SERVICES if s not in STEPPED)})")
+    parser.add_argument("--stepped", type=_names, default=STEPPED, metavar="A,B",
+                        help="the services that step and acknowledge (default: all seven)")
+    parser.add_argument("--alive-timeout", type=_nonneg, default=60.0, metavar="S",
+                        help="longest wait for everyone to be alive (default 60)")
+    parser.add_argument("--ack-timeout", type=_nonneg, default=30.0, metavar="S",
+                        help="longest wait for one tick's acknowledgements (default 30)")
+    parser.add_argument("--rejoin-timeout", type=_nonneg, default=0.0, metavar="S",
+                        help="a stepped service that goes away may rejoin (a restart) within S s; the "
+                             "clock waits and puts its tick again (default 0: its loss ends the run)")
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    if args.duration is not None and not args.duration > 0:
+        parser.error("--duration must be > 0")
+    return main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,221 @@
+"""``shipsync info`` and ``shipsync recover``: look into a recording, salvage a broken one.
+
+``info RUN.mcap [--json] [--verify]``: run, scenario, duration, channels with counts, rates and the
+sequence audit, schemas, attachments. It reads the summary only; ``--verify`` also reads every message
+(CRCs checked) and recomputes counts and the audit from the messages.
+
+``recover BROKEN.mcap -o FIXED.mcap``: one non-seeking pass that keeps every complete message of a file
+whose writer was killed, and writes a finished file (see :func:`shared.mcaplog.recover_file`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from shared import mcaplog
+from shared.errors import UserError
+
+# --------------------------------------------------------------------------------------------
+# info
+# --------------------------------------------------------------------------------------------
+
+def add_info_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, metavar="RUN.mcap", help="recording to summarize")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--verify", action="store_true",
+                        help="read every message (CRCs checked) and recompute counts and the audit")
+
+
+def summarize(path: Path, *, verify: bool = False) -> dict[str, Any]:
+    """Everything ``shipsync info`` shows, as a JSON-ready dict."""
+    with mcaplog.open_recording(path) as rec:
+        duration = (rec.end_ns - rec.start_ns) / 1e9 if rec.message_count else 0.0
+        audit = rec.audit() or {}
+        chunks = rec.summary.chunk_indexes
+        channels = []
+        for c in rec.channels.values():
+            a = audit.get(c.suffix, {})
+            channels.append({
+                "topic": c.topic, "suffix": c.suffix, "kind": c.kind, "schema": c.schema_name,
+                "encoding": c.message_encoding, "count": c.count,
+                "rate_hz": c.count / duration if duration > 0 else 0.0,
+                "missing": a.get("missing"), "gaps": a.get("gaps"), "duplicates": a.get("duplicates"),
+                "late": a.get("late"), "restarts": a.get("restarts"), "undecodable": a.get("undecodable"),
+                "first_seq": a.get("first"), "last_seq": a.get("last"),
+            })
+        out: dict[str, Any] = {
+            "file": str(path), "size_bytes": rec.size, "library": rec.header.library,
+            "run": rec.run, "status": rec.audit_status(), "recovered": rec.metadata.get(mcaplog.META_RECOVERED),
+            "start_ns": rec.start_ns, "end_ns": rec.end_ns, "duration_s": duration,
+            "messages": rec.message_count, "chunks": len(chunks),
+            "compression": sorted({c.compression or "none" for c in chunks}),
+            "channels": channels,
+            "schemas": [{"id": s.id, "name": s.name, "encoding": s.encoding, "bytes": len(s.data)}
+                        for s in rec.summary.schemas.values()],
+            "attachments": [{"name": a.name, "media_type": a.media_type, "bytes": a.data_size}
+                            for a in rec.summary.attachment_indexes],
+            "audited": bool(audit),
+            "sequence_missing": sum(a.get("missing", 0) for a in audit.values()),
+        }
+        if verify:
+            out["verify"] = _verify(rec)
+    return out
+
+
+def _verify(rec: mcaplog.Recording) -> dict[str, Any]:
+    from shared import contract
+
+    counts: dict[str, int] = {}
+    audits: dict[str, mcaplog.SeqAudit] = {}
+    undecodable: dict[str, int] = {}
+    parsers: dict[str, Any] = {}
+    n = 0
+    last = -1
+    ordered = True
+    # the sequence numbers live in the MCAP records, which LoggedMessage leaves out: read them raw
+    for cid, seq, data, lt, _pt in rec.iter_raw():
+        n += 1
+        ch = rec.channels[cid]
+        counts[ch.suffix] = counts.get(ch.suffix, 0) + 1
+        if ch.kind:
+            parser = parsers.get(ch.kind)
+            if parser is None:
+                parser = parsers[ch.kind] = contract.proto_class(ch.kind)().ParseFromString
+            try:
+                parser(data)
+            except Exception:  # protobuf's DecodeError and, on some inputs, other errors: all mean "does not decode"
+                undecodable[ch.suffix] = undecodable.get(ch.suffix, 0) + 1
+        if seq:
+            audits.setdefault(ch.suffix, mcaplog.SeqAudit()).add(seq)
+        if lt < last:
+            ordered = False
+        last = lt
+    problems = []
+    if n != rec.message_count:
+        problems.append(f"summary says {rec.message_count} messages, the file holds {n}")
+    for c in rec.channels.values():
+        if counts.get(c.suffix, 0) != c.count:
+            problems.append(f"{c.suffix}: summary says {c.count} messages, the file holds {counts.get(c.suffix, 0)}")
+    stored = rec.audit() or {}
+    for suffix, a in audits.items():
+        got = a.as_dict()
+        want = stored.get(suffix)
+        if want is not None and (got["missing"], got["duplicates"]) != (want["missing"], want["duplicates"]):
+            problems.append(f"{suffix}: audit says missing={want['missing']} duplicates={want['duplicates']}, "
+                            f"messages give missing={got['missing']} duplicates={got['duplicates']}")
+    return {"messages": n, "log_time_ordered": ordered, "undecodable": undecodable, "ok": not problems,
+            "problems": problems}
+
+
+def _fmt_time(ns: int, time_base: str) -> str:
+    if time_base == "wall":
+        return datetime.fromtimestamp(ns / 1e9, UTC).isoformat(timespec="milliseconds")
+    return f"{ns / 1e9:.3f} s"
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
+def _print_info(s: dict[str, Any]) -> None:
+    run = s["run"]
+    tb = run.get("time_base", "")
+    p = print
+    p(f"file        {s['file']} ({_human_bytes(s['size_bytes'])}, written by {s['library']})")
+    if run:
+        p(f"run         {run.get('run_id', '?')}   writer {run.get('writer', '?')}   time base {tb or '?'}")
+        p(f"scenario    {run.get('scenario_name') or '-'} (seed {run.get('seed', '?')})"
+          f"   {run.get('scenario_path') or ''}".rstrip())
+        if run.get("git_commit"):
+            dirty = " (uncommitted changes)" if run.get("git_dirty") == "true" else ""
+            p(f"git         {run['git_commit']}{dirty}")
+    if s["messages"]:
+        p(f"time        {_fmt_time(s['start_ns'], tb)} → {_fmt_time(s['end_ns'], tb)}"
+          f"   duration {s['duration_s']:.3f} s")
+    p(f"messages    {s['messages']} on {len(s['channels'])} channels in {s['chunks']} chunks "
+      f"({', '.join(s['compression']) or 'none'})")
+    st = s["status"]
+    if st:
+        p(f"closed      {st.get('status', '?')}   received {st.get('received', '?')}   "
+          f"undecodable {st.get('undecodable', '?')}   unknown keys {st.get('unknown_keys', '?')}")
+    if s["recovered"]:
+        r = s["recovered"]
+        p(f"recovered   from {r.get('source')}: {r.get('messages')} messages, {r.get('bad_chunks')} bad chunks, "
+          f"{r.get('reason')}")
+    if not s["audited"]:
+        p("audit       none in this file (no sequence audit recorded)")
+    else:
+        p(f"audit       {s['sequence_missing']} sequence numbers missing in total")
+    rows = [("channel", "kind", "count", "rate Hz", "missing", "gaps", "dup", "late", "restart", "bad")]
+    for c in s["channels"]:
+        def v(x: Any) -> str:
+            return "-" if x is None else str(x)
+        rows.append((c["suffix"], c["kind"] or "(raw)", str(c["count"]), f"{c['rate_hz']:.2f}", v(c["missing"]),
+                     v(c["gaps"]), v(c["duplicates"]), v(c["late"]), v(c["restarts"]), v(c["undecodable"])))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        p("  " + "  ".join(x.ljust(w) if i < 2 else x.rjust(w) for i, (x, w) in enumerate(zip(r, widths, strict=True))))
+    p("schemas")
+    for sc in s["schemas"]:
+        p(f"  {sc['id']:>3}  {sc['name']}  ({sc['encoding']}, {sc['bytes']} bytes)")
+    if s["attachments"]:
+        p("attachments")
+        for a in s["attachments"]:
+            p(f"  {a['name']}  ({a['media_type']}, {a['bytes']} bytes)")
+    if "verify" in s:
+        v = s["verify"]
+        bad = sum(v["undecodable"].values())
+        p(f"verify      {'ok' if v['ok'] else 'FAILED'}: {v['messages']} messages read, CRCs checked, "
+          f"{bad} do not decode, log time {'in file order' if v['log_time_ordered'] else 'not in file order'}")
+        for prob in v["problems"]:
+            p(f"  {prob}")
+
+
+def run_info(args: argparse.Namespace) -> int:
+    s = summarize(args.path, verify=args.verify)
+    if args.json:
+        json.dump(s, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        _print_info(s)
+    return 0 if s.get("verify", {"ok": True})["ok"] else 1
+
+
+# --------------------------------------------------------------------------------------------
+# recover
+# --------------------------------------------------------------------------------------------
+
+def add_recover_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, metavar="BROKEN.mcap", help="file whose writer died")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="FIXED.mcap",
+                        help="where to write the salvaged, finished file")
+    parser.add_argument("--force", action="store_true", help="overwrite the output if it exists")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def run_recover(args: argparse.Namespace) -> int:
+    if args.output.exists() and not args.force:
+        raise UserError(f"{args.output}: exists (use --force to overwrite)")
+    if args.output.parent and not args.output.parent.is_dir():
+        raise UserError(f"{args.output}: directory {args.output.parent} does not exist")
+    rep = mcaplog.recover_file(args.path, args.output)
+    if args.json:
+        json.dump(rep.as_dict(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    span = (rep.last_ns - rep.first_ns) / 1e9 if rep.messages else 0.0
+    print(f"salvaged {rep.messages} messages on {rep.channels} channels ({span:.3f} s) from {rep.chunks} chunks"
+          f"{f', skipped {rep.bad_chunks} bad chunks' if rep.bad_chunks else ''}"
+          f"{f', {rep.orphaned} messages without channel' if rep.orphaned else ''}")
+    print(f"read {rep.stopped_at} of {rep.source_size} bytes: {rep.reason}")
+    print(f"wrote {rep.output}")
+    return 0

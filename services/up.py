@@ -1,0 +1,496 @@
+"""``shipsync up [SCENARIO]``: every service of a run as its own process over Zenoh.
+
+Starts the plants, sensors, observer, controller and helm (and the lockstep clock), plus the logger
+(``DIR/run.mcap``) and the live viewer bridge when they are installed; waits until each holds its
+liveliness token; streams their output line by line with a ``[service]`` prefix (also kept in
+``DIR/logs/``); stops them all on Ctrl-C, SIGTERM or at the end: stepped services first, then the
+listeners after a grace period, so that the logger and the viewer get the last messages and flush.
+A service that dies stops the run: the launcher names it and exits 1.
+
+The launcher itself subscribes to ``state/main``, ``state/supply`` and ``est`` and writes
+``DIR/metrics.json`` with the keys of ``shipsync sim`` (states paired by tick ``k = round(stamp/dt)``),
+so ``--clock lockstep`` can be checked against ``shipsync sim`` bit for bit (``state_digest``).
+``DIR/bus.json`` holds the run's bus statistics (per-service jitter, latency, startup time).
+
+Real time: once everyone is alive the launcher announces the run's epoch (tick 0 a moment later).
+Lockstep: the clock waits for everyone, the launcher included, and ticks as fast as the slowest
+service acknowledges.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import json
+import os
+import queue
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from shared.bus import (
+    DEFAULT_RUN_ID,
+    AliveWatcher,
+    BusOptions,
+    Reader,
+    Writer,
+    add_bus_arguments,
+    bus_options,
+    declare_alive,
+    open_session,
+)
+from shared.contract import Estimate, ShipState
+from shared.errors import UserError
+from shared.runtime import CLOCKS, ENV_PARENT, StopFlag, stop_on_signals
+
+LAUNCHER = "launcher"  # the liveliness name of shipsync up itself (the clock waits for it)
+VIEWER_MODES = ("spawn", "web", "save", "none")
+_MODULES: dict[str, list[str]] = {
+    "plant-main": ["services.plant", "--ship", "main"],
+    "plant-supply": ["services.plant", "--ship", "supply"],
+    "sensor-main": ["services.sensor", "--ship", "main"],
+    "sensor-supply": ["services.sensor", "--ship", "supply"],
+    "observer": ["services.observer"],
+    "controller": ["services.controller"],
+    "helm": ["services.helm"],
+}
+LISTENERS = ("logger", "viewer")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default="scenarios/paper.toml",
+                        help="scenario TOML file (default scenarios/paper.toml)")
+    parser.add_argument("--clock", choices=CLOCKS, default="realtime",
+                        help="realtime at the scenario's rates, or lockstep as fast as it goes (default realtime)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    parser.add_argument("--out", type=Path, default=Path("runs/latest"), metavar="DIR",
+                        help="output folder: metrics.json, bus.json, logs/, run.mcap (default runs/latest)")
+    parser.add_argument("--viewer", choices=VIEWER_MODES, default=None,
+                        help="live Rerun view: spawn | web | save (DIR/run.rrd) | none "
+                             "(default: spawn with a display, else save)")
+    parser.add_argument("--no-logger", action="store_true", help="do not record DIR/run.mcap")
+    parser.add_argument("--speed", type=float, default=None, metavar="X",
+                        help="real time: sim seconds per wall second (default 1); "
+                             "lockstep: at most X (default: as fast as it goes)")
+    parser.add_argument("--alive-timeout", type=float, default=30.0, metavar="S",
+                        help="longest wait for every service to come alive (default 30)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="real time: run the stepped services with SCHED_FIFO priority N (default off)")
+    g = parser.add_argument_group("faults (docs/FAULTS.md)")
+    g.add_argument("--fault", action="append", default=[], type=_fault_arg, metavar="KIND,key=GLOB,...",
+                   help="inject a fault, e.g. drop,key=meas/*,p=0.3 (repeatable; given to every stepped "
+                        "service, each applies it to the keys it puts)")
+    g.add_argument("--kill", action="append", default=[], type=_kill_arg, metavar="SERVICE@T",
+                   help="crash SERVICE (SIGKILL) at sim time T, e.g. observer@25 (repeatable)")
+    g.add_argument("--restart", choices=RESTART_POLICIES, default="no",
+                   help=f"on-failure: restart a stepped service that dies (at most {MAX_RESTARTS} times "
+                        "each; lockstep waits for it); default no: a death ends the run")
+    add_bus_arguments(parser)
+    parser.set_defaults(run_id=None)
+
+
+RESTART_POLICIES = ("no", "on-failure")
+MAX_RESTARTS = 3
+REJOIN_TIMEOUT_S = 30.0
+
+
+def _fault_arg(text: str) -> str:
+    from shared.errors import ScenarioError
+    from shared.faults import parse_fault
+
+    try:
+        parse_fault(text)
+    except ScenarioError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _kill_arg(text: str) -> tuple[str, float]:
+    name, sep, at = text.partition("@")
+    if not sep or name not in _MODULES:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SERVICE@T with SERVICE one of {', '.join(_MODULES)}")
+    try:
+        t = float(at)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: T must be a number of sim seconds") from None
+    if not (t >= 0.0 and t != float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: T must be a finite time ≥ 0")
+    return name, t
+
+
+# --------------------------------------------------------------------------------------------
+# children
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    stepped: bool
+    proc: subprocess.Popen[str] | None = None
+    log: IO[str] | None = None
+    thread: threading.Thread | None = None
+    exit_code: int | None = None
+    stopping: bool = False
+    restarts: int = 0
+    restart_argv: list[str] | None = None  # the argv of a restarted process (without --crash-at)
+
+    def poll(self) -> int | None:
+        if self.exit_code is None and self.proc is not None:
+            self.exit_code = self.proc.poll()
+        return self.exit_code
+
+
+def _describe(code: int) -> str:
+    if code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+        return f"killed by signal {-code}"
+    if code > 128:
+        with contextlib.suppress(ValueError):
+            return f"exit {code} ({signal.Signals(code - 128).name})"
+    return f"exit {code}"
+
+
+@dataclass
+class Launcher:
+    args: argparse.Namespace
+    sc: Any
+    run_id: str
+    out: Path
+    children: list[Child] = field(default_factory=list)
+    print_lock: threading.Lock = field(default_factory=threading.Lock)
+    t0: float = field(default_factory=time.monotonic)
+    env: dict[str, str] | None = None  # the children's environment (restarts)
+
+    def say(self, line: str) -> None:
+        with self.print_lock:
+            print(f"shipsync up: {line}", file=sys.stderr, flush=True)
+
+    def _pump(self, child: Child) -> None:
+        assert child.proc is not None and child.proc.stdout is not None
+        width = max(len(c.name) for c in self.children)
+        for line in child.proc.stdout:
+            line = line.rstrip("\n")
+            if child.log is not None:
+                child.log.write(line + "\n")
+                child.log.flush()
+            with self.print_lock:
+                print(f"[{child.name:<{width}}] {line}", flush=True)
+
+    def start(self, child: Child, env: dict[str, str]) -> None:
+        logs = self.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        child.log = open(logs / f"{child.name}.log", "w", encoding="utf-8")  # noqa: SIM115 (closed in finish)
+        # own process group: a terminal's Ctrl-C reaches the launcher only, which stops the children
+        # in order; SHIPSYNC_PARENT_PID makes them exit should the launcher itself be killed
+        child.proc = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, text=True, bufsize=1, env=env,
+                                      process_group=0)
+        child.thread = threading.Thread(target=self._pump, args=(child,), daemon=True)
+
+    def restart(self, child: Child, env: dict[str, str]) -> None:
+        """Start a dead child again (``--restart on-failure``): same arguments, without the injected
+        crash; its log goes on in the same file."""
+        if child.log is not None:
+            child.log.close()
+        child.argv = child.restart_argv or child.argv
+        logs = self.out / "logs"
+        child.log = open(logs / f"{child.name}.log", "a", encoding="utf-8")  # noqa: SIM115 (closed in finish)
+        child.proc = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, text=True, bufsize=1, env=env,
+                                      process_group=0)
+        child.exit_code = None
+        child.restarts += 1
+        child.thread = threading.Thread(target=self._pump, args=(child,), daemon=True)
+        child.thread.start()
+
+    def stop_children(self, group: list[Child], sig: int, wait_s: float) -> None:
+        for c in group:
+            if c.proc is not None and c.poll() is None:
+                c.stopping = True
+                with contextlib.suppress(ProcessLookupError):
+                    c.proc.send_signal(sig)
+        deadline = time.monotonic() + wait_s
+        for c in group:
+            if c.proc is None:
+                continue
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            c.poll()
+
+    def shutdown(self) -> None:
+        stepped = [c for c in self.children if c.stepped]
+        listeners = [c for c in self.children if not c.stepped]
+        self.stop_children(stepped, signal.SIGTERM, 3.0)
+        self.stop_children(stepped, signal.SIGKILL, 2.0)
+        if any(c.proc is not None and c.poll() is None for c in listeners):
+            time.sleep(0.5)  # grace: the last messages reach the logger and the viewer
+        self.stop_children(listeners, signal.SIGINT, 10.0)
+        self.stop_children(listeners, signal.SIGTERM, 3.0)
+        self.stop_children(listeners, signal.SIGKILL, 2.0)
+        for c in self.children:
+            if c.thread is not None and c.thread.is_alive():
+                c.thread.join(timeout=2.0)
+            if c.log is not None:
+                c.log.close()
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _buses(user: BusOptions) -> tuple[BusOptions, list[str]]:
+    """The launcher's own bus options and the bus arguments its children get."""
+    if user.mode == "client":
+        return user, user.child_args()
+    hub = f"tcp/127.0.0.1:{_free_port()}"
+    mine = BusOptions(run_id=user.run_id, mode=user.mode, connect=user.connect, listen=(*user.listen, hub),
+                      config=user.config, user=user.user, password_file=user.password_file)
+    kids = BusOptions(run_id=user.run_id, mode=user.mode, connect=(*user.connect, hub), config=user.config)
+    return mine, kids.child_args()
+
+
+def _module_exists(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def _default_viewer() -> str:
+    return "spawn" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else "save"
+
+
+def _plan(args: argparse.Namespace, sc: Any, out: Path, bus_args: list[str]) -> list[Child]:
+    py = [sys.executable, "-m"]
+    common = ["--scenario", sc.path, "--duration", repr(sc.duration_s)]
+    run = [*common, "--clock", args.clock, *bus_args]
+    if args.seed is not None:
+        run += ["--seed", str(args.seed)]
+    if args.clock == "realtime":
+        if args.speed is not None:
+            run += ["--speed", repr(args.speed)]
+        if args.rt_priority:
+            run += ["--rt-priority", str(args.rt_priority)]
+    stats = out / "stats"
+    stats.mkdir(parents=True, exist_ok=True)
+    for f in args.fault:
+        run += ["--fault", f]
+    kills = dict(args.kill)
+    children = []
+    for name, mod in _MODULES.items():
+        argv = [*py, *mod, *run, "--stats", str(stats / f"{name}.json")]
+        crash = ["--crash-at", repr(kills[name])] if name in kills else []
+        children.append(Child(name, argv + crash, True, restart_argv=argv))
+    listeners: list[str] = []
+    if not args.no_logger and _module_exists("services.logger"):
+        children.append(Child("logger", [*py, "services.logger", "--scenario", sc.path, "--out", str(out),
+                                         *bus_args], False))
+        listeners.append("logger")
+    viewer = args.viewer or _default_viewer()
+    if viewer != "none" and _module_exists("viewer.bridge"):
+        children.append(Child("viewer", [*py, "viewer.bridge", "--scenario", sc.path, "--viewer", viewer,
+                                         "--out", str(out), *bus_args], False))
+        listeners.append("viewer")
+    if args.clock == "lockstep":
+        clock = [*py, "services.clock", *common, *bus_args, "--wait-for", ",".join([LAUNCHER, *listeners]),
+                 "--alive-timeout", repr(args.alive_timeout)]
+        if args.speed is not None:
+            clock += ["--speed", repr(args.speed)]
+        if args.restart == "on-failure":
+            clock += ["--rejoin-timeout", repr(REJOIN_TIMEOUT_S)]
+        children.append(Child("clock", clock, True))
+    return children
+
+
+# --------------------------------------------------------------------------------------------
+# the run
+# --------------------------------------------------------------------------------------------
+
+class RunFailedError(Exception):
+    """A service died or never came alive; the message names it."""
+
+
+def _metrics(sc: Any, states: dict[str, dict[int, ShipState]], est: Estimate | None, wall_s: float
+             ) -> tuple[dict[str, Any], int]:
+    from shared.metrics import MetricsAccumulator
+
+    acc = MetricsAccumulator(sc)
+    main, supply = states["main"], states["supply"]
+    ks = sorted(set(main) & set(supply))
+    for k in ks:
+        acc.add(k, main[k], supply[k])
+    if est is not None:
+        acc.add_estimate(est)
+    return acc.result(wall_s), sc.steps + 1 - len(ks)
+
+
+def _bus_stats(out: Path, children: list[Child]) -> dict[str, Any]:
+    stats: dict[str, Any] = {}
+    for c in children:
+        p = out / "stats" / f"{c.name}.json"
+        if p.is_file():
+            with contextlib.suppress(ValueError, OSError):
+                stats[c.name] = json.loads(p.read_text(encoding="utf-8"))
+    return stats
+
+
+def run(args: argparse.Namespace) -> int:
+    from shared.scenario import load_scenario
+
+    if args.duration is not None and not args.duration > 0:
+        raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
+    if args.speed is not None and not args.speed > 0:
+        raise UserError(f"--speed {args.speed}: must be > 0")
+    sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration, seed=args.seed)
+    run_id = args.run_id or f"{sc.name}-{secrets.token_hex(3)}"
+    if args.run_id is None and run_id == DEFAULT_RUN_ID:  # pragma: no cover - a scenario named so
+        run_id += "-up"
+    args.run_id = run_id
+    out = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot create the folder: {exc.strerror or exc}") from None
+    mine, kid_args = _buses(bus_options(args, service=LAUNCHER))
+    launcher = Launcher(args, sc, run_id, out)
+    launcher.children = _plan(args, sc, out, kid_args)
+    stop = StopFlag()
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{ENV_PARENT: str(os.getpid())})
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    launcher.env = env
+    code = 0
+    with stop_on_signals(stop), open_session(mine) as session:
+        events: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        reader = Reader(session, run_id, ("state/main", "state/supply", "est"), events=events)
+        alive = AliveWatcher(session, run_id)
+        token = declare_alive(session, run_id, LAUNCHER)
+        launcher.say(f"run {run_id}: {sc.name}, {args.clock}, {sc.duration_s:g} s, "
+                     f"{len(launcher.children)} processes, output {out}")
+        for c in launcher.children:
+            launcher.start(c, env)
+        for c in launcher.children:
+            assert c.thread is not None
+            c.thread.start()
+        states: dict[str, dict[int, ShipState]] = {"main": {}, "supply": {}}
+        last_est: Estimate | None = None
+        first_step_s: float | None = None
+        run_start = time.monotonic()
+        try:
+            missing = _wait_alive(launcher, alive, stop, args.alive_timeout)
+            if stop:
+                raise KeyboardInterrupt
+            alive_s = time.monotonic() - launcher.t0
+            launcher.say(f"all {len(launcher.children)} services alive after {alive_s:.2f} s"
+                         + (f" (not alive: {', '.join(missing)})" if missing else ""))
+            run_start = time.monotonic()
+            if args.clock == "realtime":
+                from shared.lockstep import announce_start
+
+                writer = Writer(session, run_id)
+                announce_start(writer, time.time_ns() + 100_000_000, LAUNCHER)
+            dt = sc.dt
+            finished_at: float | None = None
+            while True:
+                while True:
+                    try:
+                        suffix, sample = events.get(timeout=0.05)
+                    except queue.Empty:
+                        break
+                    r = reader.decode(suffix, sample)
+                    msg = r.msg
+                    if msg is None:
+                        continue
+                    if suffix == "est":
+                        if last_est is None or msg.stamp >= last_est.stamp:
+                            last_est = msg
+                        continue
+                    if first_step_s is None:
+                        first_step_s = time.monotonic() - launcher.t0
+                    states[msg.ship][round(msg.stamp / dt)] = msg
+                if stop:
+                    raise KeyboardInterrupt
+                _check_deaths(launcher)
+                done = [c for c in launcher.children if c.stepped and c.poll() == 0]
+                if len(done) == sum(1 for c in launcher.children if c.stepped):
+                    break
+                if done and finished_at is None:
+                    finished_at = time.monotonic()
+                if finished_at is not None and time.monotonic() - finished_at > 10.0:
+                    late = [c.name for c in launcher.children if c.stepped and c.poll() is None]
+                    raise RunFailedError(f"{', '.join(late)} did not finish within 10 s of the others")
+            wall = time.monotonic() - run_start
+            time.sleep(0.1)  # the last states in flight
+            while True:
+                try:
+                    suffix, sample = events.get_nowait()
+                except queue.Empty:
+                    break
+                r = reader.decode(suffix, sample)
+                if r.msg is not None:
+                    if suffix == "est":
+                        last_est = r.msg
+                    else:
+                        states[r.msg.ship][round(r.msg.stamp / dt)] = r.msg
+            metrics, lost = _metrics(sc, states, last_est, wall)
+            (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+            launcher.say(f"finished in {wall:.2f} s: final error {metrics['final_error_xy_m']:.3f} m, "
+                         f"digest {metrics['state_digest'][:16]}…"
+                         + (f"; {lost} ticks without both states" if lost else ""))
+        except RunFailedError as exc:
+            launcher.say(f"error: {exc}")
+            code = 1
+        except KeyboardInterrupt:
+            launcher.say(f"stopping ({'signal ' + signal.Signals(stop.signum).name if stop.signum else 'interrupted'})")
+            code = 128 + (stop.signum or signal.SIGINT)
+        finally:
+            launcher.shutdown()
+            token.undeclare()
+            alive.close()
+            reader.close()
+            bus = {"run_id": run_id, "clock": args.clock, "first_step_s": first_step_s,
+                   "services": _bus_stats(out, launcher.children),
+                   "exit": {c.name: c.exit_code for c in launcher.children}}
+            (out / "bus.json").write_text(json.dumps(bus, indent=1) + "\n", encoding="utf-8")
+    return code
+
+
+def _check_deaths(launcher: Launcher) -> None:
+    for c in launcher.children:
+        code = c.poll()
+        if code is not None and code != 0 and not c.stopping:
+            if (launcher.args.restart == "on-failure" and c.name in _MODULES and c.restarts < MAX_RESTARTS
+                    and launcher.env is not None):
+                launcher.say(f"{c.name} died ({_describe(code)}); restarting it "
+                             f"({c.restarts + 1} of at most {MAX_RESTARTS})")
+                launcher.restart(c, launcher.env)
+                continue
+            raise RunFailedError(f"{c.name} died ({_describe(code)}) {time.monotonic() - launcher.t0:.1f} s "
+                            f"after launch; see {launcher.out / 'logs' / (c.name + '.log')}")
+
+
+def _wait_alive(launcher: Launcher, alive: AliveWatcher, stop: StopFlag, timeout: float) -> list[str]:
+    want = [c.name for c in launcher.children]
+    deadline = time.monotonic() + timeout
+    while True:
+        _check_deaths(launcher)
+        missing = sorted(set(want) - alive.snapshot() - {c.name for c in launcher.children if c.poll() == 0})
+        if not missing or stop:
+            return []
+        if time.monotonic() > deadline:
+            raise RunFailedError(f"not alive after {timeout:g} s: {', '.join(missing)}")
+        alive.wait_for(want, 0.05)

@@ -1,0 +1,592 @@
+"""Fault injection on the put path: what a bad network or a bad sensor does to a run, on purpose.
+
+A :class:`FaultLayer` wraps a service's put path (``writer.put_path = FaultLayer(writer.put_path, ...)``,
+see :mod:`shared.bus`) and, per key suffix glob and time window, drops, delays, duplicates, reorders,
+corrupts or freezes the messages going through it. Every decision is drawn from a random stream seeded
+from the scenario seed, the service and the fault's index, and every time is sim time, so a lockstep run
+with faults is as deterministic as one without. Every injected fault is put on ``faults/{service}`` as a
+:class:`~shared.contract.FaultEvent` (straight to the bus, never itself faulted), so the run's MCAP says
+what was done to it.
+
+Fault kinds (the ``kind`` of a ``[[faults]]`` table or of a ``--fault`` string), applied to the
+messages put at sim times ``start_s <= t < end_s`` on keys matching ``key``:
+
+========== ===================================================================================
+outage     every message is lost
+drop       each message is lost with probability ``p``
+burst      Gilbert–Elliott losses: a two-state chain (``p_enter`` good→bad, ``p_exit`` bad→good, per
+           message) losing ``loss_bad`` of the messages in the bad state and ``loss_good`` in the good
+freeze     the value put just before ``start_s`` is put again and again, with each new message's
+           stamp and sequence number (a stuck sensor that still ticks; it decodes and re-encodes)
+corrupt    with probability ``p``: ``flips`` random bits flipped (``mode = "flip"``), the payload cut
+           short (``"truncate"``) or either (``"any"``)
+duplicate  with probability ``p`` the message is put ``copies`` more times
+delay      with probability ``p`` (default 1) the message is held ``delay_s`` plus uniform
+           ``[0, jitter_s)`` and put at the first tick at or after its due time
+reorder    with probability ``p`` the message is held and put right after the next message on its key
+           (or after ``hold_s`` if none comes)
+========== ===================================================================================
+
+The stages run in that order whatever the order of the tables: loss, content, copies, timing.
+A held message goes out at the start of a tick (the put path's ``tick`` hook), with that tick in its
+bus header, so under lockstep a delay ``d`` costs exactly ``ceil(d / dt)`` ticks.
+
+On the command line, ``--fault KIND,key=GLOB,param=value,...`` takes the same names, e.g.
+``--fault drop,key=meas/*,p=0.3`` or ``--fault outage,key=meas/supply,start_s=100,end_s=110``.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import heapq
+import math
+import random
+import zlib
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+from shared.contract import POSE_KIND, ContractError, FaultEvent, ShipState, decode, encode, kind_for_suffix
+from shared.errors import ScenarioError
+
+FAULT_KEY = "faults/{service}"
+KINDS: tuple[str, ...] = ("outage", "drop", "burst", "freeze", "corrupt", "duplicate", "delay", "reorder")
+_STAGE = {"outage": 0, "drop": 0, "burst": 0, "freeze": 1, "corrupt": 1, "duplicate": 2, "delay": 3,
+          "reorder": 3}
+CORRUPT_MODES: tuple[str, ...] = ("flip", "truncate", "any")
+_EPS = 1e-9  # sim-time comparisons: stamps are k·dt products
+
+# parameter -> (type, default, check, reason); None default = required
+_Spec = tuple[type, Any, Callable[[Any], bool] | None, str]
+_P: _Spec = (float, None, lambda x: 0.0 <= x <= 1.0, "must be a probability in [0, 1]")
+_NONNEG: _Spec = (float, 0.0, lambda x: x >= 0.0, "must be ≥ 0")
+COMMON: dict[str, _Spec] = {
+    "kind": (str, None, lambda s: s in KINDS, f"must be one of {', '.join(KINDS)}"),
+    "key": (str, "*", lambda s: bool(s) and not s.startswith("/"), "a key suffix glob such as 'meas/*'"),
+    "start_s": (float, 0.0, lambda x: x >= 0.0, "must be ≥ 0"),
+    "end_s": (float, math.inf, lambda x: x > 0.0, "must be > 0"),
+}
+PARAMS: dict[str, dict[str, _Spec]] = {
+    "outage": {},
+    "drop": {"p": _P},
+    "burst": {
+        "p_enter": _P, "p_exit": (float, None, lambda x: 0.0 < x <= 1.0, "must be in (0, 1]"),
+        "loss_bad": (float, 1.0, _P[2], _P[3]), "loss_good": (float, 0.0, _P[2], _P[3]),
+    },
+    "freeze": {},
+    "corrupt": {
+        "p": (float, 1.0, _P[2], _P[3]),
+        "mode": (str, "any", lambda s: s in CORRUPT_MODES, f"must be one of {', '.join(CORRUPT_MODES)}"),
+        "flips": (int, 1, lambda n: 1 <= n <= 64, "must be an integer in [1, 64]"),
+    },
+    "duplicate": {"p": (float, 1.0, _P[2], _P[3]),
+                  "copies": (int, 1, lambda n: 1 <= n <= 10, "must be an integer in [1, 10]")},
+    "delay": {"delay_s": (float, None, lambda x: x >= 0.0, "must be ≥ 0"), "jitter_s": _NONNEG,
+              "p": (float, 1.0, _P[2], _P[3])},
+    "reorder": {"p": _P, "hold_s": (float, 1.0, lambda x: x > 0.0, "must be > 0")},
+}
+NEEDS_WINDOW = ("outage", "freeze")  # without a window these would wipe out or freeze the whole run
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """One validated fault: ``kind`` on keys matching ``key`` over ``[start_s, end_s)`` (sim time)."""
+
+    kind: str
+    key: str = "*"
+    start_s: float = 0.0
+    end_s: float = math.inf
+    p: float = 1.0
+    p_enter: float = 0.0
+    p_exit: float = 1.0
+    loss_bad: float = 1.0
+    loss_good: float = 0.0
+    mode: str = "any"
+    flips: int = 1
+    copies: int = 1
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    hold_s: float = 1.0
+    where: str = ""  # where it was configured, for messages
+
+    def matches(self, suffix: str) -> bool:
+        return fnmatch.fnmatchcase(suffix, self.key)
+
+    def active(self, t: float) -> bool:
+        return self.start_s - _EPS <= t < self.end_s - _EPS
+
+    def describe(self) -> str:
+        """The ``--fault`` string that configures this fault."""
+        out = [self.kind, f"key={self.key}"]
+        names = [n for n in ("start_s", "end_s") if getattr(self, n) != COMMON[n][1]] + list(PARAMS[self.kind])
+        for n in names:
+            v = getattr(self, n)
+            out.append(f"{n}={v:g}" if isinstance(v, float) else f"{n}={v}")
+        return ",".join(out)
+
+
+def _coerce(file: str, where: str, value: Any, spec: _Spec) -> Any:
+    typ, _default, check, why = spec
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(file, where, f"expected a number, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if math.isnan(value):
+            raise ScenarioError(file, where, "must not be NaN")
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(file, where, f"expected an integer, got {type(value).__name__} {value!r}")
+    elif not isinstance(value, typ):
+        raise ScenarioError(file, where, f"expected a {typ.__name__}, got {type(value).__name__} {value!r}")
+    if check is not None and not check(value):
+        raise ScenarioError(file, where, f"{why} (got {value!r})")
+    return value
+
+
+def fault_from_table(raw: Mapping[str, Any], *, file: str, where: str) -> Fault:
+    """Validate one ``[[faults]]`` table (or parsed ``--fault``); errors name ``file``, the key and why."""
+    if not isinstance(raw, Mapping):
+        raise ScenarioError(file, where, "expected a table")
+    if "kind" not in raw:
+        raise ScenarioError(file, f"{where}.kind", f"required key is missing (one of {', '.join(KINDS)})")
+    kind = _coerce(file, f"{where}.kind", raw["kind"], COMMON["kind"])
+    spec = {**COMMON, **PARAMS[kind]}
+    vals: dict[str, Any] = {}
+    for name, value in raw.items():
+        if name not in spec:
+            raise ScenarioError(file, f"{where}.{name}",
+                                f"unknown key for a {kind} fault (known: {', '.join(sorted(spec))})")
+        vals[name] = _coerce(file, f"{where}.{name}", value, spec[name])
+    for name, s in spec.items():
+        if name not in vals:
+            if s[1] is None:
+                raise ScenarioError(file, f"{where}.{name}", f"required key for a {kind} fault is missing")
+            vals[name] = s[1]
+    if vals["end_s"] <= vals["start_s"]:
+        raise ScenarioError(file, f"{where}.end_s", f"must be after start_s ({vals['start_s']:g})")
+    if kind in NEEDS_WINDOW and math.isinf(vals["end_s"]) and "start_s" not in raw:
+        raise ScenarioError(file, where, f"a {kind} fault needs a window: give start_s (and end_s)")
+    if not any(c in vals["key"] for c in "*?["):
+        try:
+            kind_for_suffix(vals["key"])
+        except ContractError:
+            raise ScenarioError(file, f"{where}.key",
+                                f"{vals['key']!r} is not a key of the bus contract") from None
+    return Fault(where=f"{file}: {where}", **vals)
+
+
+def parse_fault(text: str) -> Fault:
+    """``KIND,key=GLOB,param=value,...`` (the ``--fault`` syntax) → :class:`Fault`."""
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if not parts:
+        raise ScenarioError("--fault", "", "empty fault; expected KIND,key=GLOB,param=value,...")
+    raw: dict[str, Any] = {"kind": parts[0]}
+    for p in parts[1:]:
+        name, sep, value = p.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ScenarioError("--fault", text, f"{p!r}: expected param=value")
+        if name in raw:
+            raise ScenarioError("--fault", text, f"{name} given twice")
+        raw[name] = _literal(value.strip())
+    return fault_from_table(raw, file="--fault", where=text)
+
+
+def _literal(value: str) -> Any:
+    for conv in (int, float):
+        try:
+            return conv(value)
+        except ValueError:
+            continue
+    return value
+
+
+def load_faults(tables: Sequence[Mapping[str, Any]], *, file: str,
+                extra: Iterable[str] = ()) -> tuple[Fault, ...]:
+    """A scenario's ``[[faults]]`` tables (``Scenario.faults``) plus ``--fault`` strings, validated."""
+    out = [fault_from_table(t, file=file, where=f"faults[{i}]") for i, t in enumerate(tables)]
+    out.extend(parse_fault(s) for s in extra)
+    return tuple(out)
+
+
+def scenario_faults(sc: Any, extra: Iterable[str] = ()) -> tuple[Fault, ...]:
+    return load_faults(sc.faults, file=sc.path, extra=extra)
+
+
+def stream_seed(seed: int, service: str, index: int) -> int:
+    """Seed of fault ``index``'s random stream in ``service`` (crc32: stable across processes)."""
+    return (int(seed) << 40) ^ (zlib.crc32(service.encode()) << 8) ^ index
+
+
+# --------------------------------------------------------------------------------------------
+# the layer
+# --------------------------------------------------------------------------------------------
+
+PutFn = Callable[[str, bytes, int, float, int], None]
+EmitFn = Callable[[FaultEvent, float, int], None]
+
+
+@dataclass(slots=True)
+class _Held:
+    due: float
+    order: int
+    suffix: str
+    payload: bytes
+    seq: int
+    reorder: bool = False
+
+
+class FaultLayer:
+    """A put path with faults in it; see the module docstring. ``emit(event, t, k)`` puts a FaultEvent."""
+
+    def __init__(self, inner: PutFn, faults: Sequence[Fault], *, seed: int, service: str,
+                 emit: EmitFn | None = None) -> None:
+        self.inner = inner
+        self.service = service
+        self.emit = emit
+        self.faults = tuple(sorted(faults, key=lambda f: _STAGE[f.kind]))  # stable: table order within a stage
+        index = {id(f): i for i, f in enumerate(faults)}
+        self._rng = [random.Random(stream_seed(seed, service, index[id(f)])) for f in self.faults]
+        self._bad: dict[tuple[int, str], bool] = {}      # Gilbert–Elliott state per (fault, key)
+        self._last: dict[str, bytes] = {}                # last payload per key, for freeze
+        self._frozen: dict[tuple[int, str], bytes] = {}  # value frozen per (fault, key)
+        self._held: list[tuple[float, int, _Held]] = []  # heap by (due, order)
+        self._reorder: dict[str, list[_Held]] = {}       # held for the next put on the key
+        self._order = 0
+        self._now = (0.0, 0)
+        self.counts: dict[str, int] = {k: 0 for k in KINDS}
+        self.event_seq = 0
+        self._match: dict[str, tuple[int, ...]] = {}
+
+    # -- bookkeeping ---------------------------------------------------------------------------
+    def _event(self, suffix: str, kind: str, detail: str, t: float, k: int) -> None:
+        self.counts[kind] += 1
+        if self.emit is None:
+            return
+        self.event_seq += 1
+        self.emit(FaultEvent(t, self.service, self.event_seq, suffix, kind, detail), t, k)
+
+    def _matching(self, suffix: str) -> tuple[int, ...]:
+        m = self._match.get(suffix)
+        if m is None:
+            m = self._match[suffix] = tuple(i for i, f in enumerate(self.faults) if f.matches(suffix))
+        return m
+
+    # -- the put path --------------------------------------------------------------------------
+    def __call__(self, suffix: str, payload: bytes, seq: int, t: float, k: int) -> None:
+        self._now = (t, k)
+        idx = self._matching(suffix)
+        if not idx:
+            self._deliver(suffix, payload, seq, t, k)
+            return
+        original = payload
+        copies = 1
+        delay = 0.0
+        reorder = False
+        for i in idx:
+            f, rng = self.faults[i], self._rng[i]
+            if not f.active(t):
+                if f.kind == "freeze":
+                    self._frozen.pop((i, suffix), None)
+                continue
+            kind = f.kind
+            if kind == "outage":
+                self._event(suffix, kind, f"seq {seq} lost (outage {f.start_s:g}–{f.end_s:g} s)", t, k)
+                return
+            if kind == "drop":
+                if rng.random() < f.p:
+                    self._event(suffix, kind, f"seq {seq} dropped (p={f.p:g})", t, k)
+                    return
+            elif kind == "burst":
+                bad = self._bad.get((i, suffix), False)
+                bad = (rng.random() >= f.p_exit) if bad else (rng.random() < f.p_enter)
+                self._bad[(i, suffix)] = bad
+                if rng.random() < (f.loss_bad if bad else f.loss_good):
+                    self._event(suffix, kind, f"seq {seq} lost in the {'bad' if bad else 'good'} state", t, k)
+                    return
+            elif kind == "freeze":
+                frozen = self._frozen.get((i, suffix))
+                if frozen is None:
+                    frozen = self._frozen[(i, suffix)] = self._last.get(suffix, payload)
+                payload = refresh(suffix, frozen, payload)
+                self._event(suffix, kind, f"seq {seq} carries the value frozen at {f.start_s:g} s", t, k)
+            elif kind == "corrupt":
+                if rng.random() < f.p:
+                    payload, how = corrupt(payload, rng, f.mode, f.flips)
+                    self._event(suffix, kind, f"seq {seq}: {how}", t, k)
+            elif kind == "duplicate":
+                if rng.random() < f.p:
+                    copies += f.copies
+                    self._event(suffix, kind, f"seq {seq} put {f.copies} more time(s)", t, k)
+            elif kind == "delay":
+                if rng.random() < f.p:
+                    d = f.delay_s + (rng.random() * f.jitter_s if f.jitter_s > 0.0 else 0.0)
+                    delay += d
+                    self._event(suffix, kind, f"seq {seq} held {d:.3f} s", t, k)
+            elif kind == "reorder" and rng.random() < f.p:
+                reorder = True
+                self._event(suffix, kind, f"seq {seq} held back behind the next message", t, k)
+        self._last[suffix] = original
+        hold_s = max((self.faults[i].hold_s for i in idx if self.faults[i].kind == "reorder"), default=1.0)
+        for _ in range(copies):
+            if delay > _EPS or reorder:
+                self._order += 1
+                h = _Held(t + delay + (hold_s if reorder else 0.0), self._order, suffix, payload, seq, reorder)
+                if reorder:
+                    self._reorder.setdefault(suffix, []).append(h)
+                heapq.heappush(self._held, (h.due, h.order, h))
+            else:
+                self._deliver(suffix, payload, seq, t, k)
+
+    def _deliver(self, suffix: str, payload: bytes, seq: int, t: float, k: int) -> None:
+        self.inner(suffix, payload, seq, t, k)
+        waiting = self._reorder.pop(suffix, None)
+        if waiting:  # the messages held for reordering go out right behind this one
+            for h in waiting:
+                h.reorder = False
+                h.due = -math.inf  # marks it as sent; the heap entry is skipped
+                self.inner(h.suffix, h.payload, h.seq, t, k)
+
+    def tick(self, t: float, k: int) -> None:
+        """Start of tick k: put every held message that is due (in due order), with this tick's header."""
+        self._now = (t, k)
+        heap = self._held
+        while heap and heap[0][0] <= t + _EPS:
+            _due, _order, h = heapq.heappop(heap)
+            if h.due == -math.inf:
+                continue
+            if h.reorder:
+                lst = self._reorder.get(h.suffix)
+                if lst and h in lst:
+                    lst.remove(h)
+            h.due = -math.inf
+            self._deliver(h.suffix, h.payload, h.seq, t, k)
+        inner_tick = getattr(self.inner, "tick", None)
+        if inner_tick is not None:
+            inner_tick(t, k)
+
+    def pending(self) -> int:
+        """Messages held back and not yet put."""
+        return sum(1 for _d, _o, h in self._held if h.due != -math.inf)
+
+
+def corrupt(payload: bytes, rng: random.Random, mode: str, flips: int) -> tuple[bytes, str]:
+    """Flip ``flips`` random bits or cut the payload short; returns (bytes, what was done)."""
+    if mode == "any":
+        mode = "flip" if rng.random() < 0.5 else "truncate"
+    if mode == "truncate" or not payload:
+        n = rng.randrange(len(payload)) if payload else 0
+        return payload[:n], f"truncated {len(payload)} → {n} bytes"
+    buf = bytearray(payload)
+    bits = sorted(rng.randrange(len(buf) * 8) for _ in range(flips))
+    for b in bits:
+        buf[b >> 3] ^= 1 << (b & 7)
+    return bytes(buf), f"flipped bit{'s' if len(bits) > 1 else ''} {', '.join(map(str, bits))}"
+
+
+def refresh(suffix: str, frozen: bytes, current: bytes) -> bytes:
+    """``frozen``'s value with ``current``'s stamp, sequence number and latency probe (freeze).
+
+    If either does not decode (the frozen value may itself have been corrupted), ``frozen`` goes out as
+    it is: a stuck sensor repeats what it has."""
+    kind = kind_for_suffix(suffix)
+    try:
+        old, new = decode(kind, frozen), decode(kind, current)
+    except ContractError:
+        return frozen
+    if kind == POSE_KIND:
+        old.timestamp.CopyFrom(new.timestamp)
+        return old.SerializeToString()
+    changes = {n: getattr(new, n) for n in ("stamp", "seq", "origin_ns") if hasattr(new, n)}
+    return encode(replace(old, **changes))
+
+
+# --------------------------------------------------------------------------------------------
+# wiring into a service
+# --------------------------------------------------------------------------------------------
+
+def install(writer: Any, faults: Sequence[Fault], *, seed: int, service: str) -> FaultLayer | None:
+    """Wrap ``writer.put_path`` (a :class:`shared.bus.Writer`) with the faults that concern ``service``'s
+    keys; FaultEvents go to ``faults/{service}`` through ``writer.raw_put``. None when there are none."""
+    if not faults:
+        return None
+    key = FAULT_KEY.format(service=service)
+    raw = writer.raw_put
+
+    def emit(ev: FaultEvent, t: float, k: int) -> None:
+        raw(key, encode(ev), ev.seq, t, k)
+
+    layer = FaultLayer(writer.put_path, faults, seed=seed, service=service, emit=emit)
+    writer.put_path = layer
+    return layer
+
+
+def _fault_arg(text: str) -> str:
+    import argparse
+
+    try:
+        parse_fault(text)
+    except ScenarioError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _time_arg(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(v) and v >= 0.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite time ≥ 0 s")
+    return v
+
+
+def add_fault_arguments(parser: Any) -> None:
+    """``--fault`` and ``--crash-at`` for a service (``shipsync up`` passes them on)."""
+    g = parser.add_argument_group("fault injection")
+    g.add_argument("--fault", action="append", default=[], type=_fault_arg, metavar="KIND,key=GLOB,...",
+                   help="inject a fault into this service's puts (repeatable), e.g. drop,key=meas/*,p=0.3 or "
+                        f"delay,key=est,delay_s=0.5,jitter_s=0.1 (kinds: {', '.join(KINDS)})")
+    g.add_argument("--crash-at", type=_time_arg, default=None, metavar="S",
+                   help="crash (SIGKILL itself) at sim time S, before stepping that tick")
+
+
+class _CrashAt:
+    """A node that kills its own process at the first tick at or after ``t`` (``--crash-at``): under
+    lockstep the crash falls on an exact tick, before anything of that tick is put."""
+
+    def __init__(self, node: Any, t: float, dt: float) -> None:
+        self._node = node
+        self._k = math.ceil(t / dt - _EPS)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._node, name)
+
+    def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+        if k >= self._k:
+            import os
+            import signal
+            import sys
+
+            print(f"{self._node.service}: crashing at tick {k} as asked (--crash-at)", file=sys.stderr, flush=True)
+            os.kill(os.getpid(), signal.SIGKILL)
+        return self._node.step(k, inbox)
+
+
+def crash_at(node: Any, t: float, dt: float) -> Any:
+    return _CrashAt(node, t, dt)
+
+
+# --------------------------------------------------------------------------------------------
+# the faulted loop in one process
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class FaultedRun:
+    """What :func:`run_faulted` measured: ``metrics`` (the keys of ``shipsync sim``) plus the faults."""
+
+    metrics: dict[str, Any]
+    modes: list[tuple[float, int, str]]          # (t, ModeKind, reason) at every change
+    events: list[FaultEvent]
+    rejected: dict[str, dict[str, int]]          # service -> reason -> count
+    predicted_ticks: int                         # observer estimates made without correction
+    alarms: dict[str, int]                       # plant service -> stale-command alarms raised
+    max_info_age_s: float                        # oldest the controller's information got
+
+
+def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, health: bool = True,
+                restarts: Mapping[str, float] | None = None) -> FaultedRun:
+    """Run ``sc`` in one process with lockstep's semantics and the fault layer on every service's put path,
+    and validation on every service's inputs: encode → faults → validate/decode at each receiver → inbox,
+    messages put at tick k applied at tick k+1, held messages released at the start of a tick.
+
+    This is what ``shipsync up --clock lockstep`` with the same faults computes, bit for bit (tests check
+    it), in a fraction of the time. ``health=False`` skips the health puts (only matters to faults on
+    ``health/*`` or ``*``). ``restarts`` maps a service to the sim time at which it crashes and a fresh
+    process takes its place (lockstep waits for it, so it steps that very tick, with nothing received)."""
+    from shared.contract import HEALTH, Health, ModeKind
+    from shared.metrics import MetricsAccumulator
+    from shared.nodes import STEPPED, build_node, build_nodes
+    from shared.validate import validator_for
+
+    sc = sc if seed is None else sc.with_overrides(seed=seed)
+    nodes = build_nodes(sc)
+    receivers: dict[str, list[str]] = {}
+    for name, node in nodes.items():
+        for s in node.inputs:
+            receivers.setdefault(s, []).append(name)
+    validators = {name: validator_for(sc) for name in nodes}
+    pending: dict[str, list[tuple[str, Any, int]]] = {name: [] for name in nodes}
+    inboxes: dict[str, dict[str, Any]] = {name: {} for name in nodes}
+    wire: list[tuple[str, bytes, int, int]] = []
+    events: list[FaultEvent] = []
+
+    def raw(suffix: str, payload: bytes, seq: int, t: float, k: int) -> None:
+        wire.append((suffix, payload, seq, k))
+
+    def emit(ev: FaultEvent, t: float, k: int) -> None:
+        events.append(ev)
+
+    layers = {name: FaultLayer(raw, faults, seed=sc.seed, service=name, emit=emit) for name in nodes}
+    counters: dict[str, int] = {}
+    acc = MetricsAccumulator(sc)
+    ctl = nodes["controller"]
+    modes: list[tuple[float, int, str]] = [(0.0, int(ModeKind.SYNCHRONIZED), "")]
+    predicted = 0
+    max_age = 0.0
+    health_every = max(1, round(sc.tick_hz / sc.health_hz))
+    hseq = 0
+    crash_k = {name: max(1, math.ceil(t / sc.dt - _EPS)) for name, t in (restarts or {}).items()}
+    for k in range(sc.steps + 1):
+        t = k * sc.dt
+        for name, kk in crash_k.items():
+            if kk == k:  # a new process: fresh node, nothing received, nothing held, its own streams
+                nodes[name] = build_node(name, sc)
+                inboxes[name], pending[name] = {}, []
+                validators[name] = validator_for(sc)
+                layers[name] = FaultLayer(raw, faults, seed=sc.seed, service=name, emit=emit)
+        ctl = nodes["controller"]
+        states: dict[str, Any] = {}
+        for name in STEPPED:
+            node, inbox = nodes[name], inboxes[name]
+            keep: list[tuple[str, Any, int]] = []
+            for item in pending[name]:
+                if item[2] < k:
+                    inbox[item[0]] = item[1]
+                else:
+                    keep.append(item)
+            pending[name] = keep
+            outs = node.step(k, inbox)
+            layer = layers[name]
+            layer.tick(t, k)
+            for suffix, msg in outs:
+                seq = getattr(msg, "seq", None)
+                if seq is None:
+                    seq = counters[suffix] = counters.get(suffix, 0) + 1
+                if isinstance(msg, ShipState):
+                    states[msg.ship] = msg
+                elif suffix == "est":
+                    acc.add_estimate(msg)
+                    predicted += not msg.corrected
+                layer(suffix, encode(msg), int(seq), t, k)
+            if health and (k + 1) % health_every == 0:
+                hseq += 1
+                layer(HEALTH.format(service=name), encode(Health(t, name, hseq, name)), hseq, t, k)
+        for suffix, payload, _seq, kk in wire:
+            for name in receivers.get(suffix, ()):
+                if crash_k.get(name, -1) >= kk:  # put before a restarted process could have heard it
+                    continue
+                msg, _why = validators[name].check_payload(suffix, payload, kk)
+                if msg is not None:
+                    pending[name].append((suffix, msg, kk))
+        wire.clear()
+        acc.add(k, states["main"], states["supply"])
+        if int(ctl.mode) != modes[-1][1]:
+            modes.append((t, int(ctl.mode), ctl.reason))
+        max_age = max(max_age, ctl.age)
+    metrics = acc.result(0.0)
+    rejected = {name: {r: n for r, n in v.counts.items() if n} for name, v in validators.items()}
+    alarms = {name: nodes[name].alarms for name in nodes if name.startswith("plant-")}  # type: ignore[attr-defined]
+    return FaultedRun(metrics, modes, events, rejected, predicted, alarms, max_age)

@@ -1,0 +1,669 @@
+"""The service loop: one stepped node, its Zenoh session, real time or lockstep, health at ``health_hz``.
+
+Real time. Tick ``k`` of a run falls at wall time ``epoch + k·dt/speed``; every service agrees on
+``epoch`` (``--start-at``, or the run's start tick on ``clock/tick``, or the header of any message it
+receives, see :mod:`shared.bus`), so they agree on ``k`` and on sim time ``t_k = k·dt``. A service
+steps at ``epoch + k·dt/speed + phase``, an absolute deadline (no drift). The default phases put the
+chain sensor → observer → controller → plant a fraction of a millisecond apart
+(:func:`default_phase_s`), so a measurement reaches the thrusters within the same period. It measures
+the lateness of every wake-up (jitter), counts overruns (a step that ends after the next deadline;
+missed ticks are stepped late, never skipped, so the dynamics keep their time base), and on plants the
+latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and controller) to
+the moment the plant applies the thrust.
+
+Lockstep (see :mod:`shared.lockstep`). The service waits for ``Tick k``, then for every ``(key, seq)``
+of the tick's ``expect`` list on the keys it reads, steps on the messages put at ticks ``< k`` only
+(later ones are held back), publishes, and acknowledges with the ``(key, seq)`` it put.
+
+Either way the node sees, per input key, the latest decoded message; a payload that does not decode, is
+not finite or fails the optional validator is counted as rejected and never reaches it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import gc
+import json
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from shared.bus import (
+    AliveWatcher,
+    BusOptions,
+    Reader,
+    Received,
+    Validator,
+    Writer,
+    add_bus_arguments,
+    bus_options,
+    declare_alive,
+    open_session,
+)
+from shared.contract import ACK, HEALTH, SHIPS, TICK, Ack, Health, ShipState, Tick
+from shared.errors import UserError
+
+if TYPE_CHECKING:
+    from shared.nodes import Node
+
+CLOCKS: tuple[str, ...] = ("realtime", "lockstep")
+ENV_PARENT = "SHIPSYNC_PARENT_PID"  # set by ``shipsync up``: exit when that process goes away
+_WAKE = ("", None)  # queue sentinel: re-check the stop flag
+_PHASE_SLOTS = {"sensor": 0, "helm": 1, "observer": 1, "controller": 2, "plant": 3}
+
+
+def _slot(service: str) -> int:
+    return _PHASE_SLOTS.get(service.split("-", 1)[0], 0)
+
+
+def default_phase_s(service: str, period_s: float) -> float:
+    """Offset of a service within the real-time period: sensor 0, observer/helm δ, controller 2δ,
+    plants 3δ with δ = min(0.5 ms, period/5), so measurement → thrust takes about 3δ."""
+    delta = min(0.5e-3, period_s / 5.0)
+    return _slot(service) * delta
+
+
+def producer_of(suffix: str) -> str | None:
+    """The service that publishes a node input key (None for keys no stepped service produces)."""
+    head, _, rest = suffix.partition("/")
+    if head == "cmd":
+        return "controller" if rest == "supply" else "helm"
+    return {"state": f"plant-{rest}", "meas": f"sensor-{rest}", "est": "observer"}.get(head)
+
+
+def same_period_inputs(service: str, inputs: tuple[str, ...]) -> tuple[str, ...]:
+    """Inputs produced earlier in the same real-time period (observer ← sensors, controller ← observer,
+    plants ← controller/helm): at its phase a service waits briefly for this tick's message on them."""
+    me = _slot(service)
+    return tuple(s for s in inputs if (p := producer_of(s)) is not None and _slot(p) < me)
+
+
+@dataclass(frozen=True, slots=True)
+class LoopOptions:
+    clock: str = "realtime"
+    tick_hz: float = 10.0
+    last_tick: int = 100            # ticks k = 0 … last_tick (real time; lockstep stops on Tick.stop)
+    health_every: int = 10          # ticks between Health messages
+    speed: float = 1.0              # real time: sim seconds per wall second
+    start_at: float | None = None   # real time: wall time (Unix s) of tick 0; None = from the bus
+    phase_s: float | None = None    # None = default_phase_s
+    stale_after_s: float = 1.0      # an input older than this (sim time) counts as stale
+    tick_timeout_s: float = 30.0    # lockstep: longest wait for a tick's expected messages
+    start_timeout_s: float = 0.0    # real time: longest wait for the start (0 = forever)
+    stats_path: str | None = None   # write the whole run's statistics here as JSON at exit
+    rt_priority: int = 0            # > 0: SCHED_FIFO priority for the process (needs privileges)
+    sensor_every: int = 1           # sensor period in ticks (measurements are waited for on those ticks)
+    fresh_wait_s: float | None = None  # real time: longest wait for this tick's input; None = default
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.tick_hz
+
+
+# --------------------------------------------------------------------------------------------
+# statistics
+# --------------------------------------------------------------------------------------------
+
+def percentile(sorted_values: list[float], q: float) -> float:
+    """Nearest-rank percentile of an already sorted list (0.0 when empty)."""
+    if not sorted_values:
+        return 0.0
+    i = min(len(sorted_values) - 1, max(0, math.ceil(q / 100.0 * len(sorted_values)) - 1))
+    return sorted_values[i]
+
+
+@dataclass
+class Stats:
+    """Jitter (wake lateness), overruns and latency: per health window and over the whole run."""
+
+    lateness_ms: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    input_wait_ms: list[float] = field(default_factory=list)
+    window_lateness: list[float] = field(default_factory=list)
+    window_latency: list[float] = field(default_factory=list)
+    steps: int = 0
+    overruns: int = 0
+    window_steps: int = 0
+    window_start_ns: int = 0
+    started_ns: int = 0
+
+    def step(self, lateness_ms: float | None) -> None:
+        self.steps += 1
+        self.window_steps += 1
+        if lateness_ms is not None:
+            self.lateness_ms.append(lateness_ms)
+            self.window_lateness.append(lateness_ms)
+
+    def latency(self, ms: float) -> None:
+        self.latency_ms.append(ms)
+        self.window_latency.append(ms)
+
+    def take_window(self, now_ns: int) -> tuple[float, list[float], list[float]]:
+        span = (now_ns - self.window_start_ns) / 1e9 if self.window_start_ns else 0.0
+        rate = self.window_steps / span if span > 0 else 0.0
+        lat, late = sorted(self.window_latency), sorted(self.window_lateness)
+        self.window_latency, self.window_lateness = [], []
+        self.window_steps, self.window_start_ns = 0, now_ns
+        return rate, late, lat
+
+    def summary(self) -> dict[str, Any]:
+        late, lat, wait = sorted(self.lateness_ms), sorted(self.latency_ms), sorted(self.input_wait_ms)
+        return {
+            "input_wait_p50_ms": percentile(wait, 50), "input_wait_p99_ms": percentile(wait, 99),
+            "steps": self.steps, "overruns": self.overruns,
+            "jitter_p50_ms": percentile(late, 50), "jitter_p99_ms": percentile(late, 99),
+            "jitter_max_ms": late[-1] if late else 0.0,
+            "latency_n": len(lat), "latency_p50_ms": percentile(lat, 50),
+            "latency_p99_ms": percentile(lat, 99), "latency_max_ms": lat[-1] if lat else 0.0,
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# process plumbing
+# --------------------------------------------------------------------------------------------
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT (or by hand); wakes the loop through its event queue."""
+
+    def __init__(self, events: queue.SimpleQueue[Any] | None = None) -> None:
+        self._event = threading.Event()
+        self.events = events
+        self.signum: int | None = None
+
+    def set(self, signum: int | None = None) -> None:
+        self.signum = signum if self.signum is None else self.signum
+        self._event.set()
+        if self.events is not None:
+            self.events.put(_WAKE)
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: StopFlag) -> Iterator[StopFlag]:
+    """Route SIGTERM and SIGINT to ``stop`` while inside (main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    for s in old:
+        signal.signal(s, lambda signum, _frame: stop.set(signum))
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _libc() -> Any:
+    try:
+        return ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
+
+
+def exit_with_parent() -> None:
+    """When started by ``shipsync up`` (``$SHIPSYNC_PARENT_PID``), get SIGTERM if the launcher dies,
+    so that a killed launcher never leaves orphans behind. Linux only; elsewhere a no-op."""
+    want = os.environ.get(ENV_PARENT)
+    libc = _libc()
+    if not want or libc is None or not sys.platform.startswith("linux"):
+        return
+    libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    if str(os.getppid()) != want:  # the launcher died before we asked
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def tune_process(rt_priority: int = 0) -> None:
+    """Tighter sleeps (1 µs timer slack instead of 50 µs) and, if asked, SCHED_FIFO. Call before the
+    zenoh session opens, so its threads inherit the policy."""
+    libc = _libc()
+    if libc is not None and sys.platform.startswith("linux"):
+        libc.prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK, 1 ns
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except (PermissionError, AttributeError, OSError) as exc:
+            raise UserError(f"--rt-priority {rt_priority}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------------
+
+class ServiceLoop:
+    """One node on the bus. Use :func:`run_service`; this class holds the state the two clocks share.
+
+    Samples are handled on the zenoh network thread (decode, hold or apply, and in lockstep the step
+    itself), under :attr:`lock`; the main thread sleeps, keeps the real-time deadlines and watches for
+    signals and timeouts.
+    """
+
+    def __init__(self, node: Node, bus: BusOptions, opts: LoopOptions, stop: StopFlag,
+                 log: Callable[[str], None], *, validator: Validator | None = None,
+                 wrap_writer: Callable[[Writer], None] | None = None) -> None:
+        self.node, self.bus, self.opts, self.stop, self.log = node, bus, opts, stop, log
+        self.validator, self.wrap_writer = validator, wrap_writer
+        self.service = node.service
+        self.inputs = tuple(node.inputs)
+        self.lockstep = opts.clock == "lockstep"
+        self.dt = opts.dt
+        self.lock = threading.RLock()
+        self.arrival = threading.Condition(self.lock)  # real time: an input arrived
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self.inbox: dict[str, Any] = {}
+        self.inbox_k: dict[str, int] = {}
+        self.stats = Stats()
+        self.health_seq = 0
+        self.last_origin = 0
+        self.is_plant = self.service.startswith("plant-")
+        # real time
+        self.k = 0
+        self.epoch_ns = 0
+        self.started = threading.Event()
+        # lockstep
+        self.ticks: dict[int, Tick] = {}
+        self.held: list[Received] = []
+        self.arrived: set[tuple[str, int, int]] = set()
+        self.waiting: tuple[int, float, list[str]] | None = None  # tick, since (monotonic), missing
+        self.seen_tick = False
+        self.rejoin_k = -1  # the tick a restarted service joined at
+        self.alive: AliveWatcher | None = None
+        self.reader: Reader
+        self.writer: Writer
+
+    def attach(self, session: Any) -> None:
+        """Declare the subscriptions and the publisher side (before the liveliness token)."""
+        handler = self._on_lockstep if self.lockstep else self._on_realtime
+        self.reader = Reader(session, self.bus.run_id, (*self.inputs, TICK), handler=handler,
+                             validator=self.validator)
+        self.writer = Writer(session, self.bus.run_id)
+        if self.wrap_writer is not None:  # e.g. a fault-injection layer around the put path
+            self.wrap_writer(self.writer)
+        if self.lockstep:
+            self.alive = AliveWatcher(session, self.bus.run_id, on_change=self._on_alive)
+
+    def detach(self) -> None:
+        """Undeclare everything; a step in flight on the network thread finishes first."""
+        self.done.set()
+        self.reader.close()
+        if self.alive is not None:
+            self.alive.close()
+        with self.lock:
+            self.writer.close()
+
+    # -- shared pieces -------------------------------------------------------------------------
+    def _apply(self, r: Received, k_now: int) -> None:
+        if r.msg is None:
+            return
+        self.inbox[r.suffix] = r.msg
+        self.inbox_k[r.suffix] = r.k if r.k >= 0 else k_now
+
+    def _step(self, k: int) -> None:
+        """Step the node on the inbox and publish its outputs for tick ``k`` (lock held)."""
+        applied_ns = time.time_ns()
+        outs = self.node.step(k, self.inbox)
+        t = k * self.dt
+        w = self.writer
+        w.begin_tick(t, k)
+        for suffix, msg in outs:
+            if (self.is_plant and not self.lockstep and isinstance(msg, ShipState)
+                    and msg.origin_ns and msg.origin_ns != self.last_origin):
+                # measurement → applied thrust, once per measurement behind the command
+                self.last_origin = msg.origin_ns
+                self.stats.latency((applied_ns - msg.origin_ns) / 1e6)
+            w.publish(suffix, msg, t, k)
+        if (k + 1) % self.opts.health_every == 0:
+            self._health(k)
+
+    def _stale(self, k: int) -> int:
+        limit = self.opts.stale_after_s / self.dt
+        return sum(1 for s in self.inputs if s not in self.inbox_k or k - self.inbox_k[s] > limit)
+
+    def _health(self, k: int) -> None:
+        rate, late, lat = self.stats.take_window(time.monotonic_ns())
+        self.health_seq += 1
+        r, w = self.reader, self.writer
+        h = Health(
+            stamp=k * self.dt, source=self.service, seq=self.health_seq, service=self.service,
+            rate_hz=rate, jitter_p50_ms=percentile(late, 50), jitter_p99_ms=percentile(late, 99),
+            jitter_max_ms=late[-1] if late else 0.0, overruns=self.stats.overruns,
+            stale_inputs=self._stale(k), received=r.received, rejected=r.rejected,
+            published=w.published, latency_p50_ms=percentile(lat, 50),
+            latency_p99_ms=percentile(lat, 99),
+            detail=getattr(self.node, "status", "") or r.last_reject,  # a node's alarm or mode first
+        )
+        w.publish(HEALTH.format(service=self.service), h, k * self.dt, k)
+
+    def _finish(self) -> None:
+        s = self.stats.summary()
+        wall = (time.monotonic_ns() - self.stats.started_ns) / 1e9 if self.stats.started_ns else 0.0
+        s.update(service=self.service, clock=self.opts.clock, wall_s=wall,
+                 rate_hz=s["steps"] / wall if wall > 0 else 0.0, received=self.reader.received,
+                 rejected=self.reader.rejected, published=self.writer.published)
+        line = (f"{self.service}: {s['steps']} steps in {wall:.2f} s, overruns {s['overruns']}, "
+                f"rejected {s['rejected']}")
+        if not self.lockstep:
+            line += (f", jitter p50/p99/max {s['jitter_p50_ms']:.3f}/{s['jitter_p99_ms']:.3f}/"
+                     f"{s['jitter_max_ms']:.3f} ms")
+        if s["latency_n"]:
+            line += f", latency p50/p99 {s['latency_p50_ms']:.3f}/{s['latency_p99_ms']:.3f} ms"
+        self.log(line)
+        if self.opts.stats_path:
+            with open(self.opts.stats_path, "w", encoding="utf-8") as f:
+                json.dump(s, f, indent=1)
+
+    # -- real time -----------------------------------------------------------------------------
+    def _on_realtime(self, suffix: str, sample: Any) -> None:
+        with self.lock:
+            r = self.reader.decode(suffix, sample)
+            if not self.epoch_ns and r.epoch_ns:
+                self.epoch_ns = r.epoch_ns
+                self.started.set()
+            if suffix != TICK and r.msg is not None:
+                self._apply(r, self.k)
+                self.arrival.notify_all()
+
+    def run_realtime(self) -> int:
+        o = self.opts
+        if o.start_at is not None:
+            self.epoch_ns = int(o.start_at * 1e9)
+        waited_from = time.monotonic()
+        while not self.epoch_ns:  # the start tick, or any message that carries the run's epoch
+            if self.stop:
+                return 0
+            if o.start_timeout_s and time.monotonic() - waited_from > o.start_timeout_s:
+                raise UserError(f"no start of run {self.bus.run_id!r} seen on the bus within "
+                                f"{o.start_timeout_s:g} s")
+            self.started.wait(0.2)
+        self.writer.epoch_ns = self.epoch_ns
+        period_ns = round(self.dt / o.speed * 1e9)
+        phase_s = default_phase_s(self.service, self.dt / o.speed) if o.phase_s is None else o.phase_s
+        # deadlines on the monotonic clock, anchored once to the wall-clock epoch
+        mono_epoch = self.epoch_ns - time.time_ns() + time.monotonic_ns() + round(phase_s * 1e9)
+        behind = time.monotonic_ns() - mono_epoch
+        # a little late (the start announcement was slow): catch up from tick 0; a service that joins a
+        # run in progress (a restart) starts at the current tick instead
+        k = 0 if behind < 1e9 else math.ceil(behind / period_ns)
+        # an input produced earlier in the period is waited for (briefly) so that a slow hop costs its
+        # own delay, not a whole period; measurements only on the ticks the sensors sample
+        fresh = same_period_inputs(self.service, self.inputs)
+        wait_s = min(period_ns / 4e9, 5e-3) if o.fresh_wait_s is None else o.fresh_wait_s
+        wait_ns = round(wait_s * 1e9)
+        every = max(1, o.sensor_every)
+        stats, stop, arrival, inbox_k = self.stats, self.stop, self.arrival, self.inbox_k
+        stats.started_ns = stats.window_start_ns = time.monotonic_ns()
+        while k <= o.last_tick and not stop:
+            deadline = mono_epoch + k * period_ns
+            left = deadline - time.monotonic_ns()
+            if left > 0 and stop.wait(left / 1e9):
+                break
+            woke = time.monotonic_ns()
+            with arrival:
+                need = [s for s in fresh if k % every == 0 or not s.startswith("meas/")] if wait_ns else []
+                if need:
+                    until = woke + wait_ns
+                    while any(inbox_k.get(s, -1) < k for s in need):
+                        rest = until - time.monotonic_ns()
+                        if rest <= 0:
+                            break
+                        arrival.wait(rest / 1e9)
+                    stats.input_wait_ms.append((time.monotonic_ns() - woke) / 1e6)
+                self.k = k
+                self._step(k)
+                self.writer.take_puts()
+            stats.step((woke - deadline) / 1e6)
+            if time.monotonic_ns() > deadline + period_ns:
+                stats.overruns += 1
+            k += 1
+        self._finish()
+        return 0
+
+    # -- lockstep ------------------------------------------------------------------------------
+    def _on_lockstep(self, suffix: str, sample: Any) -> None:
+        with self.lock:
+            if self.done.is_set():
+                return
+            try:
+                r = self.reader.decode(suffix, sample)
+                if suffix == TICK:
+                    if r.msg is not None and not self.seen_tick and r.msg.k > self.k:
+                        # the first tick seen is past 0: a restarted service joining a run in progress
+                        # (the clock re-puts the tick it waits on); it steps from there on what it gets
+                        self.k = self.rejoin_k = r.msg.k
+                    if r.msg is not None:
+                        self.seen_tick = True
+                    if r.msg is not None and r.msg.k >= self.k:
+                        self.ticks[r.msg.k] = r.msg
+                else:
+                    if r.seq >= 0:
+                        self.arrived.add((suffix, r.seq, r.k))
+                    self.held.append(r)
+                self._advance()
+            except Exception as exc:  # handed to the main thread, which re-raises it
+                self.error = exc
+                self.done.set()
+
+    def _on_alive(self, _service: str, _up: bool) -> None:
+        with self.lock:
+            if self.done.is_set() or not self.ticks:
+                return
+            try:
+                self._advance()
+            except Exception as exc:  # handed to the main thread, which re-raises it
+                self.error = exc
+                self.done.set()
+
+    def _advance(self) -> None:
+        """Step every tick that is ready (lock held)."""
+        while not self.done.is_set():
+            tick = self.ticks.get(self.k)
+            if tick is None:
+                return
+            if tick.stop:
+                self.done.set()
+                return
+            missing = self._missing(tick)
+            if missing:
+                if self.waiting is None or self.waiting[0] != tick.k:
+                    self.waiting = (tick.k, time.monotonic(), missing)
+                else:
+                    self.waiting = (tick.k, self.waiting[1], missing)
+                return
+            self.waiting = None
+            k = tick.k
+            del self.ticks[k]
+            keep: list[Received] = []
+            for r in self.held:
+                if r.k < k:
+                    if r.k > self.rejoin_k or self.rejoin_k < 0:
+                        self._apply(r, k)
+                else:
+                    keep.append(r)  # put at tick k by a faster service: not for this step
+            self.held = keep
+            self.arrived = {a for a in self.arrived if a[2] >= k}
+            self._step(k)
+            self.stats.step(None)
+            puts = self.writer.take_puts()
+            self.writer.control(ACK.format(service=self.service),
+                                Ack(k * self.dt, self.service, k, k, self.service, puts), k)
+            self.k = k + 1
+
+    def _missing(self, tick: Tick) -> list[str]:
+        if self.rejoin_k >= 0 and tick.k <= self.rejoin_k + 1:
+            # a restarted service subscribed while the others stepped tick rejoin_k: what they put up to
+            # then may or may not have reached it, so it waits for none of it (and steps on none of it)
+            return []
+        out: list[str] = []
+        prev = tick.k - 1
+        alive = self.alive.alive if self.alive is not None else set()
+        inputs = self.inputs
+        for e in tick.expect:
+            if e.key.startswith("alive/"):
+                if e.key[6:] not in alive:
+                    out.append(e.key)
+            elif e.key in inputs and (e.key, e.seq, prev) not in self.arrived:
+                out.append(f"{e.key}#{e.seq}")
+        return out
+
+    def run_lockstep(self) -> int:
+        self.stats.started_ns = self.stats.window_start_ns = time.monotonic_ns()
+        with self.lock:
+            self._advance()  # a tick may have arrived before the main thread got here
+        while not self.done.wait(0.2):
+            if self.stop:
+                break
+            with self.lock:
+                w = self.waiting
+            if w is not None and time.monotonic() - w[1] > self.opts.tick_timeout_s:
+                raise LockstepError(f"{self.service}: tick {w[0]}: still missing {', '.join(w[2][:5])} "
+                                    f"after {self.opts.tick_timeout_s:g} s")
+        self.done.set()
+        if self.error is not None:
+            raise self.error
+        self._finish()
+        return 0
+
+
+class LockstepError(RuntimeError):
+    """The lockstep protocol cannot go on (a message that was acknowledged never arrived)."""
+
+
+def run_service(node: Node, bus: BusOptions, opts: LoopOptions, *, stop: StopFlag | None = None,
+                log: Callable[[str], None] | None = None, validator: Validator | None = None,
+                wrap_writer: Callable[[Writer], None] | None = None) -> int:
+    """Run ``node`` as a service until the run ends or ``stop`` is set; returns the exit code
+    (0, or 128 + signal when a signal stopped it).
+
+    ``validator`` screens every decoded input (see :class:`shared.bus.Reader`); ``wrap_writer`` gets
+    the :class:`~shared.bus.Writer` before the first put, to wrap its ``put_path``."""
+    if opts.clock not in CLOCKS:
+        raise UserError(f"clock {opts.clock!r}: expected one of {', '.join(CLOCKS)}")
+    say = log or (lambda line: print(line, file=sys.stderr, flush=True))
+    tune_process(opts.rt_priority)
+    stop = stop or StopFlag()
+    loop = ServiceLoop(node, bus, opts, stop, say, validator=validator, wrap_writer=wrap_writer)
+    with open_session(bus) as session:
+        loop.attach(session)
+        gc.freeze()  # everything built so far is permanent: keeps collections short in the loop
+        token = declare_alive(session, bus.run_id, node.service)
+        try:
+            with stop_on_signals(stop):
+                code = loop.run_lockstep() if loop.lockstep else loop.run_realtime()
+        finally:
+            token.undeclare()
+            loop.detach()
+    # stopped by a signal: the shell convention 128 + signal, so a launcher can tell it from the end
+    return 128 + stop.signum if code == 0 and stop.signum is not None else code
+
+
+# --------------------------------------------------------------------------------------------
+# command line shared by the services
+# --------------------------------------------------------------------------------------------
+
+def add_run_arguments(parser: argparse.ArgumentParser, *, default_clock: str = "realtime") -> None:
+    """Arguments every stepped service (and the clock) takes, bus arguments included."""
+    parser.add_argument("--scenario", default="scenarios/paper.toml", metavar="PATH",
+                        help="scenario file (default scenarios/paper.toml)")
+    parser.add_argument("--clock", choices=CLOCKS, default=default_clock,
+                        help=f"real time at the scenario's rates, or lockstep ticks (default {default_clock})")
+    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+                        help="sim seconds to run (default: the scenario's duration_s)")
+    parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    g = parser.add_argument_group("real time")
+    g.add_argument("--start-at", type=float, default=None, metavar="UNIX_S",
+                   help="wall time of tick 0 (default: the run's start announced on the bus)")
+    g.add_argument("--speed", type=_positive, default=1.0, metavar="X",
+                   help="sim seconds per wall second (default 1)")
+    g.add_argument("--phase-ms", type=float, default=None, metavar="MS",
+                   help="offset within the period (default: by role, sensor first, plant last)")
+    g.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run with SCHED_FIFO priority N (needs privileges; default off)")
+    parser.add_argument("--stats", default=None, metavar="FILE",
+                        help="write the run's step/jitter/latency statistics to FILE as JSON at exit")
+    from shared.faults import add_fault_arguments
+
+    add_fault_arguments(parser)
+    add_bus_arguments(parser)
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number > 0")
+    return v
+
+
+def service_parser(description: str | None, prog: str) -> argparse.ArgumentParser:
+    doc = (description or "").strip()
+    first, _, rest = doc.partition("\n")
+    return argparse.ArgumentParser(prog=prog, description=first, epilog=rest.strip() or None,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def loop_options(args: argparse.Namespace, sc: Any) -> LoopOptions:
+    return LoopOptions(
+        clock=args.clock, tick_hz=sc.tick_hz, last_tick=sc.steps,
+        health_every=max(1, round(sc.tick_hz / sc.health_hz)), speed=args.speed, start_at=args.start_at,
+        sensor_every=sc.sensor_every,
+        phase_s=None if args.phase_ms is None else args.phase_ms / 1e3, stats_path=args.stats,
+        rt_priority=args.rt_priority,
+    )
+
+
+def quiet_math_threads() -> None:
+    """One BLAS/OpenMP thread per process (set before numpy loads): the nodes do 3×3 algebra, and idle
+    BLAS workers spinning on a small machine shared by ten processes only steal the CPU."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def serve(service: str, args: argparse.Namespace) -> int:
+    """Load the scenario, build the service's node and run it; user errors → one line, exit 2."""
+    from shared.nodes import build_node
+    from shared.scenario import load_scenario
+
+    prog = f"shipsync-{service.split('-', 1)[0]}"
+    exit_with_parent()
+    quiet_math_threads()
+    try:
+        sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration, seed=args.seed)
+        node = build_node(service, sc)
+        # fault injection and input validation (shared/faults.py, shared/validate.py)
+        from shared.faults import crash_at, install, scenario_faults
+        from shared.validate import validator_for
+
+        faults = scenario_faults(sc, getattr(args, "fault", ()))
+        if getattr(args, "crash_at", None) is not None:
+            node = crash_at(node, args.crash_at, sc.dt)
+        return run_service(node, bus_options(args, service=service), loop_options(args, sc),
+                           validator=validator_for(sc),
+                           wrap_writer=lambda w: install(w, faults, seed=sc.seed, service=service))
+    except UserError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except LockstepError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def ship_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ship", choices=SHIPS, required=True, help="which ship")
+

@@ -1,0 +1,85 @@
+"""The one blueprint: every view has data behind it from a real run, and Rerun reads it back."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.test_view import SCENARIO, rerun_verify, rrd_summary, sim_recording
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _views(node: Any) -> list[Any]:
+    out = [node] if hasattr(node, "origin") else []
+    for child in getattr(node, "contents", []) or []:
+        out += _views(child)
+    return out
+
+
+def _mapped_paths(recording: Path) -> set[str]:
+    """Entity paths the mapping produces for a recording (plus its statics)."""
+    from shared.contract import decode
+    from shared.mcaplog import open_recording
+    from shared.offset import offset_from
+    from shared.scenario import load_scenario
+    from viewer.mapping import Mapper, Station, wanted
+
+    by_key: dict[str, list[Any]] = defaultdict(list)
+    with open_recording(recording) as rec:
+        for m in rec.messages(suffixes=wanted):
+            by_key[m.suffix].append(decode(m.kind, m.data))
+    mapper = Mapper(Station(offset_from(load_scenario(SCENARIO).tables)))
+    paths = {s.path for s in mapper.statics()}
+    for suffix in sorted(by_key, key=lambda s: not s.startswith("state")):
+        paths |= {r.path for r in mapper.add(suffix, by_key[suffix]) if len(r)}
+    return paths
+
+
+def test_every_view_shows_data_from_a_run(tmp_path: Path) -> None:
+    from viewer.blueprint import build_blueprint
+
+    paths = _mapped_paths(sim_recording(tmp_path, duration=10.0))
+    views = _views(build_blueprint().root_container)
+    names = [str(v.name) for v in views]
+    assert len(names) == len(set(names)), "view names must be unique"
+    # health and faults come from services, not from `shipsync sim`: those views are checked in the
+    # live bridge tests
+    from_services = ("/bus/health", "/bus/drops")
+    for v in views:
+        origin = str(v.origin)
+        contents = v.contents if isinstance(v.contents, list) else [v.contents]
+        prefixes = [c.replace("$origin", origin).removesuffix("/**") for c in map(str, contents)]
+        if any(p.startswith(from_services) for p in prefixes):
+            continue
+        assert any(p == pre or p.startswith(pre + "/") for p in paths for pre in prefixes), (v.name, prefixes)
+
+
+def test_the_map_and_the_plots_are_there() -> None:
+    import rerun.blueprint as rrb
+
+    from viewer.blueprint import build_blueprint
+
+    views = _views(build_blueprint().root_container)
+    spatial = {str(v.origin) for v in views if isinstance(v, rrb.Spatial2DView)}
+    assert spatial == {"/world", "/world/main/hull"}  # earth-fixed map and main-ship frame
+    series = {str(v.origin) for v in views if isinstance(v, rrb.TimeSeriesView)}
+    assert {"/errors", "/observer/errors", "/observer/velocity", "/observer/acceleration", "/thrust/supply",
+            "/bus/health/rate_hz", "/bus/health/jitter_p99_ms", "/bus/health/latency_p99_ms", "/bus/drops"} <= series
+    assert any(isinstance(v, rrb.TextLogView) for v in views)
+    assert any(isinstance(v, rrb.StateTimelineView) for v in views)
+
+
+def test_blueprint_file_reads_back(tmp_path: Path) -> None:
+    from viewer.blueprint import build_blueprint
+    from viewer.rr_out import APP_ID
+
+    out = tmp_path / "shipsync.rbl"
+    build_blueprint().save(APP_ID, out)
+    assert rerun_verify(out).returncode == 0
+    s = rrd_summary(out)
+    assert s.blueprints == 1
+    assert {"Map: x north →, y east ↓ [m]", "Synchronization error e", "Bus: rate [Hz]"} <= s.view_names

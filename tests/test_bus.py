@@ -1,0 +1,275 @@
+"""shared.bus: configuration, the put path, the receive path and liveliness, over real zenoh sessions."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from shared.bus import (
+    HEADER,
+    AliveWatcher,
+    BusError,
+    BusOptions,
+    Reader,
+    Writer,
+    add_bus_arguments,
+    bus_options,
+    declare_alive,
+    open_session,
+    zenoh_config,
+)
+from shared.contract import Command, KeySeq, ShipState, decode, encode, pose_of
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    add_bus_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def state(seq: int, x: float = 1.0) -> ShipState:
+    return ShipState(seq * 0.1, "plant-main", seq, "main", (x, 2.0, 0.5), (0.1, 0.0, 0.01))
+
+
+class Inbox:
+    """Collects decoded samples from a Reader's handler, with a wait for a count."""
+
+    def __init__(self) -> None:
+        self.items: list[Any] = []
+        self.cond = threading.Condition()
+        self.reader: Reader | None = None
+
+    def __call__(self, suffix: str, sample: Any) -> None:
+        assert self.reader is not None
+        r = self.reader.decode(suffix, sample)
+        with self.cond:
+            self.items.append(r)
+            self.cond.notify_all()
+
+    def wait(self, n: int, timeout: float = 10.0) -> list[Any]:
+        with self.cond:
+            self.cond.wait_for(lambda: len(self.items) >= n, timeout)
+            return list(self.items)
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[Any, Any, str]]:
+    """Two sessions joined on a fresh loopback port, and a unique run id."""
+    port = free_port()
+    run = f"t{port}"
+    a = open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",)))
+    b = open_session(BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        yield a, b, run
+    finally:
+        b.close()
+        a.close()
+
+
+def settle(writer: Writer, suffix: str, timeout: float = 5.0) -> None:
+    """Wait until the remote subscription is known to the publisher (so no put goes nowhere)."""
+    pub = writer.publisher(suffix)
+    deadline = time.monotonic() + timeout
+    while not pub.matching_status and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert pub.matching_status, f"no subscriber matched {suffix}"
+
+
+def test_default_config_is_peer_on_loopback_without_multicast() -> None:
+    conf = zenoh_config(bus_options(parse()))
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    connect = json.loads(conf.get_json("connect/endpoints"))
+    assert listen and all(e.startswith("tcp/127.0.0.1:") for e in listen)
+    assert connect == ["tcp/127.0.0.1:7447"]
+
+
+def test_explicit_endpoints_mode_and_config_file(tmp_path: Path) -> None:
+    ns = parse("--connect", "tcp/127.0.0.1:9", "--mode", "client", "--run-id", "r1")
+    opts = bus_options(ns)
+    assert (opts.run_id, opts.mode, opts.connect) == ("r1", "client", ("tcp/127.0.0.1:9",))
+    conf = zenoh_config(opts)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    cfg = tmp_path / "z.json5"
+    cfg.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } }, '
+                   'listen: { endpoints: ["tcp/127.0.0.1:0"] } }')
+    conf = zenoh_config(bus_options(parse("--config", str(cfg))))
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    # the child arguments reproduce the options
+    assert bus_options(parse(*opts.child_args())) == opts
+
+
+def test_bad_bus_arguments(tmp_path: Path) -> None:
+    for argv in (["--mode", "bogus"], ["--run-id", "a/b"], ["--run-id", ""], ["--connect", "nonsense"]):
+        with pytest.raises(SystemExit) as exc:
+            parse(*argv)
+        assert exc.value.code == 2, argv
+    with pytest.raises(BusError, match="no such file"):
+        zenoh_config(bus_options(parse("--config", str(tmp_path / "missing.json5"))))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ this is not json5")
+    with pytest.raises(BusError, match="bad.json5"):
+        zenoh_config(bus_options(parse("--config", str(bad))))
+    with pytest.raises(BusError, match="password"):
+        zenoh_config(BusOptions(user="observer"))
+
+
+def test_credentials_from_the_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "observer").write_text("s3cret\n")
+    monkeypatch.setenv("SHIPSYNC_ZENOH_CREDENTIALS_DIR", str(tmp_path))
+    monkeypatch.delenv("SHIPSYNC_ZENOH_USER", raising=False)
+    monkeypatch.delenv("SHIPSYNC_ZENOH_PASSWORD_FILE", raising=False)
+    opts = bus_options(parse("--mode", "client", "--connect", "tcp/127.0.0.1:9"), service="observer")
+    assert opts.user == "observer" and opts.password_file == str(tmp_path / "observer")
+    conf = zenoh_config(opts)
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "observer"
+
+
+def test_publish_and_receive_with_header(pair: tuple[Any, Any, str]) -> None:
+    a, b, run = pair
+    inbox = Inbox()
+    inbox.reader = Reader(b, run, ("state/main", "pose/main"), handler=inbox)
+    w = Writer(a, run, epoch_ns=123)
+    settle(w, "state/main")
+    settle(w, "pose/main")
+    msgs = [state(i, x=i * 1.5) for i in range(1, 6)]
+    for i, m in enumerate(msgs):
+        w.publish("state/main", m, m.stamp, 10 + i)
+    w.publish("pose/main", pose_of(msgs[-1]), 0.5, 14)
+    got = inbox.wait(6)
+    states = [r for r in got if r.suffix == "state/main"]
+    assert [r.msg for r in states] == msgs  # float64 end to end, bit for bit
+    assert [(r.seq, r.k, r.epoch_ns) for r in states] == [(i, 9 + i, 123) for i in range(1, 6)]
+    pose = next(r for r in got if r.suffix == "pose/main")
+    assert pose.msg.pose.position.x == msgs[-1].eta[0] and pose.seq == 1  # counted per key: no seq field
+    assert w.take_puts() == [*(KeySeq("state/main", i) for i in range(1, 6)), KeySeq("pose/main", 1)]
+    assert w.take_puts() == []
+    assert inbox.reader.received == 6 and inbox.reader.rejected == 0
+
+
+def test_bad_payloads_are_counted_never_raised(pair: tuple[Any, Any, str]) -> None:
+    a, b, run = pair
+    inbox = Inbox()
+    inbox.reader = Reader(b, run, ("cmd/supply",), handler=inbox)
+    w = Writer(a, run)
+    settle(w, "cmd/supply")
+    nan = Command(0.1, "controller", 1, "supply", (math.nan, 0.0, 0.0), (0.0, 0.0, 0.0))
+    good = Command(0.2, "controller", 2, "supply", (1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
+    w.raw_put("cmd/supply", b"\xff\xfe garbage \x00", 7, 0.0, 1)  # not protobuf
+    w.publish("cmd/supply", nan, 0.1, 1)
+    w.publisher("cmd/supply").put(encode(good))  # no bus header at all
+    w.publish("cmd/supply", good, 0.2, 2)
+    got = inbox.wait(4)
+    assert [r.msg is None for r in got] == [True, True, False, False]
+    assert "does not decode" in got[0].reason and got[0].seq == 7  # the header survives a bad payload
+    assert "non-finite" in got[1].reason
+    assert (got[2].seq, got[2].k) == (-1, -1) and got[2].msg == good
+    assert got[3].msg == good
+    assert inbox.reader.received == 4 and inbox.reader.rejected == 2
+
+
+def test_validator_rejects_and_sees_the_put_tick(pair: tuple[Any, Any, str]) -> None:
+    a, b, run = pair
+    seen: list[tuple[str, int]] = []
+
+    def validator(suffix: str, msg: Any, k: int) -> str | None:
+        seen.append((suffix, k))
+        return "too far" if msg.eta[0] > 100 else None
+
+    inbox = Inbox()
+    inbox.reader = Reader(b, run, ("state/main",), handler=inbox, validator=validator)
+    w = Writer(a, run)
+    settle(w, "state/main")
+    w.publish("state/main", state(1, x=1e6), 0.1, 3)
+    w.publish("state/main", state(2), 0.2, 4)
+    got = inbox.wait(2)
+    assert got[0].msg is None and "too far" in got[0].reason and got[1].msg == state(2)
+    assert seen == [("state/main", 3), ("state/main", 4)]
+
+
+def test_put_path_can_be_wrapped(pair: tuple[Any, Any, str]) -> None:
+    a, b, run = pair
+    inbox = Inbox()
+    inbox.reader = Reader(b, run, ("state/main",), handler=inbox)
+    w = Writer(a, run)
+    settle(w, "state/main")
+    calls: list[tuple[str, int, float, int]] = []
+    ticks: list[int] = []
+    inner = w.put_path
+
+    class DropOdd:
+        def __call__(self, suffix: str, payload: bytes, seq: int, t: float, k: int) -> None:
+            calls.append((suffix, seq, t, k))
+            if seq % 2 == 0:
+                inner(suffix, payload, seq, t, k)
+
+        def tick(self, t: float, k: int) -> None:
+            ticks.append(k)
+
+    w.put_path = DropOdd()
+    for k in range(1, 5):
+        w.begin_tick(k * 0.1, k)
+        w.publish("state/main", state(k), k * 0.1, k)
+    got = inbox.wait(2)
+    assert [r.seq for r in got] == [2, 4]
+    assert ticks == [1, 2, 3, 4] and [c[1] for c in calls] == [1, 2, 3, 4]
+    assert w.take_puts() == [KeySeq("state/main", 2), KeySeq("state/main", 4)]  # only what really went out
+
+
+def test_run_ids_do_not_see_each_other(pair: tuple[Any, Any, str]) -> None:
+    a, b, run = pair
+    other = run + "x"
+    mine, theirs = Inbox(), Inbox()
+    mine.reader = Reader(b, run, ("state/main",), handler=mine)
+    theirs.reader = Reader(b, other, ("state/main",), handler=theirs)
+    wa, wb = Writer(a, run), Writer(a, other)
+    settle(wa, "state/main")
+    settle(wb, "state/main")
+    for i in range(1, 4):
+        wa.publish("state/main", state(i, x=1.0), 0.0, i)
+        wb.publish("state/main", state(i, x=-1.0), 0.0, i)
+    assert [r.msg.eta[0] for r in mine.wait(3)] == [1.0] * 3
+    assert [r.msg.eta[0] for r in theirs.wait(3)] == [-1.0] * 3
+    time.sleep(0.1)
+    assert len(mine.items) == 3 and len(theirs.items) == 3
+
+
+def test_liveliness_tokens_come_and_go(pair: tuple[Any, Any, str]) -> None:
+    a, b, run = pair
+    changes: list[tuple[str, bool]] = []
+    watcher = AliveWatcher(b, run, on_change=lambda s, up: changes.append((s, up)))
+    token = declare_alive(a, run, "observer")
+    assert watcher.wait_for(["observer"], 5.0) == set()
+    token.undeclare()
+    deadline = time.monotonic() + 5.0
+    while "observer" in watcher.snapshot() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert "observer" not in watcher.snapshot()
+    assert changes == [("observer", True), ("observer", False)]
+    assert watcher.wait_for(["observer"], 0.05) == {"observer"}
+
+
+def test_header_layout() -> None:
+    assert HEADER.size == 24
+    assert HEADER.unpack(HEADER.pack(5, -1, 2**62)) == (5, -1, 2**62)
+    assert decode("ShipState", encode(state(3))) == state(3)

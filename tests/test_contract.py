@@ -1,0 +1,164 @@
+"""The bus contract: key expressions, message round trips, the pose fast path, descriptor sets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+from typing import Any
+
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from shared.contract import (
+    MESSAGES,
+    POSE_KIND,
+    SERVICES,
+    SHIPS,
+    ContractError,
+    KeySeq,
+    PoseMsg,
+    ShipState,
+    decode,
+    descriptor_set,
+    encode,
+    finite,
+    key,
+    kind_for_suffix,
+    pose_msg,
+    pose_of_values,
+    schema_name,
+    suffix_of,
+)
+
+SETTINGS = settings(max_examples=100, deadline=None)
+f64 = st.floats(allow_nan=False, allow_infinity=False)
+i64 = st.integers(-(2**63), 2**63 - 1)
+vec3 = st.tuples(f64, f64, f64)
+keyseqs = st.lists(st.builds(KeySeq, st.text(max_size=20), i64), max_size=4)
+BY_TYPE = {"float": f64, "int": i64, "str": st.text(max_size=30), "bool": st.booleans(), "Vec3": vec3,
+           "list[KeySeq]": keyseqs}
+
+
+def message_of(kind: str) -> st.SearchStrategy[Any]:
+    cls = MESSAGES[kind]
+    return st.builds(cls, **{f.name: BY_TYPE[str(f.type)] for f in fields(cls)})
+
+
+@pytest.mark.parametrize("kind", sorted(MESSAGES))
+@given(data=st.data())
+@SETTINGS
+def test_encode_decode_round_trip(kind: str, data: st.DataObject) -> None:
+    msg = data.draw(message_of(kind))
+    back = decode(kind, encode(msg))
+    assert type(back) is type(msg)
+    assert back == msg
+    # bit for bit: float64 end to end (−0.0 included)
+    for f in fields(msg):
+        a, b = getattr(msg, f.name), getattr(back, f.name)
+        if isinstance(a, float):
+            assert math.copysign(1.0, a) == math.copysign(1.0, b) and a.hex() == b.hex()
+        if isinstance(a, tuple):
+            assert [x.hex() for x in a] == [x.hex() for x in b]
+
+
+def test_every_message_kind_is_covered() -> None:
+    assert set(MESSAGES) == {"ShipState", "Measurement", "Estimate", "Command", "Mode", "Health", "Tick", "Ack",
+                             "FaultEvent"}
+
+
+@given(stamp=st.floats(0.0, 1e9, allow_nan=False), x=f64, y=f64, yaw=st.floats(-1e3, 1e3, allow_nan=False))
+@settings(max_examples=300, deadline=None)
+def test_hand_written_pose_encoder_equals_protobuf(stamp: float, x: float, y: float, yaw: float) -> None:
+    fast = decode(POSE_KIND, encode(PoseMsg(stamp, x, y, yaw)))
+    ref = pose_of_values(stamp, x, y, yaw)
+    assert fast == ref
+    assert 0 <= fast.timestamp.nanos <= 999_999_999
+    # and the bytes protobuf itself would write decode the same way
+    assert decode(POSE_KIND, ref.SerializeToString()) == fast
+
+
+def test_pose_of_a_state() -> None:
+    st_ = ShipState(12.25, "plant-main", 3, "main", (1.0, 2.0, math.pi / 2), (0.0, 0.0, 0.0))
+    p = decode(POSE_KIND, encode(pose_msg(st_)))
+    assert (p.timestamp.seconds, p.timestamp.nanos) == (12, 250_000_000)
+    assert (p.pose.position.x, p.pose.position.y, p.pose.position.z) == (1.0, 2.0, 0.0)
+    assert p.pose.orientation.z == pytest.approx(math.sin(math.pi / 4))
+    assert p.frame_id == "world"
+
+
+@pytest.mark.parametrize("kind", [*sorted(MESSAGES), POSE_KIND])
+def test_descriptor_set_parses_and_describes_the_message(kind: str) -> None:
+    fds = descriptor_pb2.FileDescriptorSet()
+    fds.ParseFromString(descriptor_set(kind))
+    assert len(fds.file) >= 1
+    # a fresh pool built only from those bytes knows the type (what an MCAP reader does)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    desc = pool.FindMessageTypeByName(schema_name(kind))
+    if kind != POSE_KIND:
+        assert [f.name for f in desc.fields] == [f.name for f in fields(MESSAGES[kind])]
+        cls = message_factory.GetMessageClass(desc)
+        sample = MESSAGES[kind](**{f.name: _zero(str(f.type)) for f in fields(MESSAGES[kind])})
+        parsed = cls()
+        parsed.ParseFromString(encode(sample))  # the bus bytes parse with the stored schema
+    else:
+        assert {f.name for f in desc.fields} == {"timestamp", "frame_id", "pose"}
+
+
+def _zero(t: str) -> Any:
+    return {"float": 1.5, "int": 7, "str": "x", "bool": True, "Vec3": (1.0, 2.0, 3.0),
+            "list[KeySeq]": [KeySeq("a", 1)]}[t]
+
+
+def test_kind_for_suffix_on_every_key() -> None:
+    expect = {}
+    for s in SHIPS:
+        expect |= {f"state/{s}": "ShipState", f"pose/{s}": POSE_KIND, f"meas/{s}": "Measurement",
+                   f"cmd/{s}": "Command"}
+    for svc in SERVICES:
+        expect |= {f"health/{svc}": "Health", f"clock/ack/{svc}": "Ack", f"faults/{svc}": "FaultEvent"}
+    expect |= {"est": "Estimate", "mode": "Mode", "clock/tick": "Tick", "faults": "FaultEvent"}
+    for suffix, kind in expect.items():
+        assert kind_for_suffix(suffix) == kind, suffix
+    for bad in ("alive/observer", "nonsense", "", "status/main"):
+        with pytest.raises(ContractError):
+            kind_for_suffix(bad)
+
+
+@given(run=st.text(alphabet=st.characters(blacklist_characters="/*$?#", blacklist_categories=("Cs",)),
+                   min_size=1, max_size=20),
+       suffix=st.sampled_from(["state/main", "est", "clock/ack/helm", "health/plant-supply"]))
+@SETTINGS
+def test_key_and_suffix_round_trip(run: str, suffix: str) -> None:
+    k = key(run, suffix)
+    assert k == f"shipsync/{run}/{suffix}"
+    assert suffix_of(run, k) == suffix
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "run*", "$x", "what?", "#1"])
+def test_bad_run_ids_rejected(bad: str) -> None:
+    with pytest.raises(ContractError, match="run id"):
+        key(bad, "est")
+
+
+def test_suffix_of_another_run_is_rejected() -> None:
+    with pytest.raises(ContractError, match="not under"):
+        suffix_of("a", "shipsync/b/est")
+
+
+def test_decode_garbage_is_a_contract_error() -> None:
+    good = encode(ShipState(1.0, "plant-main", 1, "main", (1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))
+    with pytest.raises(ContractError, match="ShipState"):
+        decode("ShipState", good[:-3])
+    with pytest.raises(ContractError):
+        decode("Estimate", b"\xff\xff\xff\xff")
+
+
+def test_finite() -> None:
+    ok = ShipState(1.0, "s", 1, "main", (1.0, 2.0, 3.0), (4.0, 5.0, 6.0))
+    assert finite(ok)
+    assert not finite(ShipState(math.nan, "s", 1, "main", (1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))
+    assert not finite(ShipState(1.0, "s", 1, "main", (1.0, math.inf, 3.0), (4.0, 5.0, 6.0)))

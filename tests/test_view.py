@@ -1,0 +1,212 @@
+"""``shipsync view``: a real recording (from ``shipsync sim``) into a .rrd, checked with Rerun's own tools
+(``rerun rrd verify`` and ``rerun.chunk.RrdReader``) against the MCAP read by the mcap library's own
+reader with its protobuf decoder (no shipsync code on the checking side)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+SHIPSYNC = [str(BIN / "shipsync")]
+RERUN = str(BIN / "rerun")
+SCENARIO = REPO / "scenarios" / "paper.toml"
+
+pytestmark = pytest.mark.timeout(120)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers, also used by test_bridge and test_blueprint
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class RrdSummary:
+    rows: Counter[str] = field(default_factory=Counter)            # temporal rows per entity
+    static: set[str] = field(default_factory=set)                  # entities with static data
+    timelines: set[str] = field(default_factory=set)
+    view_names: set[str] = field(default_factory=set)              # from the blueprint store
+    blueprints: int = 0
+    columns: dict[str, dict[str, list[Any]]] = field(default_factory=dict)  # entity -> column -> values
+
+
+def rrd_summary(path: Path, columns_of: tuple[str, ...] = ()) -> RrdSummary:
+    """What a .rrd holds, read with Rerun's own chunk reader."""
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(path)
+    out = RrdSummary()
+    for c in (r.stream().to_chunks() if r.recordings() else []):
+        if c.is_static:
+            out.static.add(c.entity_path)
+            continue
+        out.rows[c.entity_path] += c.num_rows
+        out.timelines |= set(c.timeline_names)
+        if c.entity_path in columns_of:
+            rb = c.to_record_batch()
+            cols = out.columns.setdefault(c.entity_path, {})
+            for name in rb.schema.names:
+                cols.setdefault(name, []).extend(rb.column(name).to_pylist())
+    bps = r.blueprints()
+    out.blueprints = len(bps)
+    for bp in bps:
+        for c in r.stream(store=bp).to_chunks():
+            rb = c.to_record_batch()
+            for name in rb.schema.names:
+                if name.endswith("display_name"):
+                    out.view_names |= {v[0] if isinstance(v, list) else v for v in rb.column(name).to_pylist() if v}
+    return out
+
+
+def rerun_verify(path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([RERUN, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+
+
+def mcap_messages(path: Path) -> tuple[Counter[str], dict[str, list[Any]]]:
+    """Per-suffix counts and decoded messages, via the mcap library and its protobuf decoder."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    counts: Counter[str] = Counter()
+    decoded: dict[str, list[Any]] = {}
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _msg, proto in reader.iter_decoded_messages():
+            suffix = channel.topic.split("/", 2)[2]
+            counts[suffix] += 1
+            if suffix in ("state/main", "est"):
+                decoded.setdefault(suffix, []).append(proto)
+    return counts, decoded
+
+
+def blueprint_view_names() -> set[str]:
+    from viewer.blueprint import build_blueprint
+
+    names: set[str] = set()
+
+    def walk(node: Any) -> None:
+        if getattr(node, "name", None) and hasattr(node, "origin"):
+            names.add(str(node.name))
+        for child in getattr(node, "contents", []) or []:
+            walk(child)
+
+    walk(build_blueprint().root_container)
+    return names
+
+
+def sim_recording(out: Path, duration: float = 30.0, scenario: Path = SCENARIO) -> Path:
+    subprocess.run([*SHIPSYNC, "sim", str(scenario), "--duration", str(duration), "--out", str(out),
+                    "--no-report", "--quiet"], check=True, capture_output=True, timeout=60)
+    return out / "run.mcap"
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sim_recording(tmp_path_factory.mktemp("sim"))
+
+
+def _view(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*SHIPSYNC, "view", *args], capture_output=True, text=True, timeout=90, env=env)
+
+
+# --------------------------------------------------------------------------------------------
+# tests
+# --------------------------------------------------------------------------------------------
+
+def test_view_saves_the_run_with_the_blueprint(recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "view.rrd"
+    p = _view(str(recording), "--save", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "station: " in p.stdout and f"open it with: rerun {out}" in p.stdout
+    v = rerun_verify(out)
+    assert v.returncode == 0, v.stderr
+
+    counts, decoded = mcap_messages(recording)
+    s = rrd_summary(out, columns_of=("/world/main/hull",))
+    assert s.timelines == {"sim_time"}  # a recording has no wall-clock timeline
+    assert s.rows["/world/main/hull"] == s.rows["/world/main/trail"] == counts["state/main"]
+    assert s.rows["/world/supply/hull"] == counts["state/supply"]
+    assert s.rows["/world/main/measured"] == counts["meas/main"]
+    assert s.rows["/observer/velocity/x/estimated"] == counts["est"]
+    assert s.rows["/thrust/supply/surge/saturated"] == counts["cmd/supply"]
+    # the scenario in the recording gives the station, the true errors and the ghost hull
+    assert s.rows["/world/station"] == counts["state/main"]
+    assert s.rows["/errors/e/x"] == counts["state/main"]
+    assert s.rows["/world/main/estimate"] == counts["est"]
+    assert {"/world/main/hull", "/world/station", "/events/mode"} <= s.static
+    # poses and (in lockstep) clock messages are not shown
+    assert not any(p.startswith(("/pose", "/clock")) for p in s.rows)
+
+    # the hull is where the plant says, in sim time
+    hull = s.columns["/world/main/hull"]
+    tcol = next(k for k in hull if k == "sim_time")
+    trans = next(k for k in hull if k.endswith("translation"))
+    got = {round(t.total_seconds() * 1e9) if hasattr(t, "total_seconds") else int(t): v[0]
+           for t, v in zip(hull[tcol], hull[trans], strict=True)}
+    for m in decoded["state/main"][:: max(1, len(decoded["state/main"]) // 20)]:
+        x, y, _ = got[round(m.stamp * 1e9)]
+        assert (x, y) == pytest.approx((m.eta.x, m.eta.y), abs=1e-3)
+
+    assert s.blueprints == 1
+    assert s.view_names == blueprint_view_names()
+
+
+def test_view_without_a_display_saves_beside_the_recording(recording: Path, tmp_path: Path) -> None:
+    rec = tmp_path / "run.mcap"
+    rec.write_bytes(recording.read_bytes())
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = _view(str(rec), env=env)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "run.rrd").is_file()
+    assert f"open it with: rerun {tmp_path / 'run.rrd'}" in p.stdout
+    assert rerun_verify(tmp_path / "run.rrd").returncode == 0
+
+
+def test_view_takes_the_scenario_from_the_command_line(tmp_path: Path) -> None:
+    """A recording without its scenario still shows the ships; --scenario adds the station."""
+    rec = sim_recording(tmp_path / "sim", duration=5.0)
+    moved = tmp_path / "elsewhere.mcap"
+    moved.write_bytes(rec.read_bytes())
+    p = _view(str(moved), "--save", str(tmp_path / "a.rrd"), "--scenario", str(SCENARIO))
+    assert p.returncode == 0, p.stderr
+    assert f"station: {SCENARIO}" in p.stdout
+    assert rrd_summary(tmp_path / "a.rrd").rows["/world/station"] > 0
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap file at all", b"\x89MCAP0\r\n" + b"\0" * 40])
+def test_bad_recordings_are_one_line_errors(tmp_path: Path, content: bytes) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    p = _view(str(bad), "--save", str(tmp_path / "x.rrd"))
+    assert p.returncode == 2
+    assert p.stderr.startswith("shipsync view: error: ") and p.stderr.count("\n") == 1, p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_missing_recording_and_bad_arguments(tmp_path: Path) -> None:
+    p = _view(str(tmp_path / "nope.mcap"))
+    assert p.returncode == 2 and "no such recording" in p.stderr
+    p = _view(str(tmp_path / "nope.mcap"), "--viewer", "teleport")
+    assert p.returncode == 2 and "invalid choice" in p.stderr
+
+
+def test_save_refuses_to_overwrite_the_recording(recording: Path, tmp_path: Path) -> None:
+    rec = tmp_path / "run.mcap"
+    rec.write_bytes(recording.read_bytes())
+    p = _view(str(rec), "--save", str(rec))
+    assert p.returncode == 2 and "overwrite" in p.stderr
+    assert rec.read_bytes() == recording.read_bytes()
+
+
+def test_importing_the_viewer_does_not_import_rerun() -> None:
+    code = ("import sys, viewer.view, viewer.bridge, viewer.blueprint, viewer.mapping, viewer.rr_out; "
+            "sys.exit('rerun' in sys.modules or 'zenoh' in sys.modules)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert p.returncode == 0, p.stderr

@@ -1,0 +1,283 @@
+"""Viewer bridge: streams a live run into Rerun (``python -m viewer.bridge``, ``shipsync-viewer``).
+
+Subscribes: ``state/{main,supply}``, ``meas/{main,supply}``, ``est``, ``cmd/{main,supply}``, ``mode``,
+``faults``, ``health/{service}`` of the run.
+Publishes: ``health/viewer`` (1 Hz), liveliness ``alive/viewer`` (declared once the sink and the
+subscriptions are up, so a clock started with ``--wait-for viewer`` loses nothing).
+
+Sinks (``--viewer``): ``spawn`` the native viewer, ``web`` the web viewer served on 127.0.0.1 (its URL
+is printed), ``save`` ``DIR/run.rrd``, ``none`` (subscribe and count only). Default: spawn where a
+display exists ($DISPLAY or $WAYLAND_DISPLAY), else save.
+
+Time: ``sim_time`` from the message stamps; ``wall_time`` is when the bridge received the data (sim
+data is never placed by wall clock). The zenoh callbacks only queue; one thread decodes, maps with
+:class:`viewer.mapping.Mapper` (the same mapping as ``shipsync view``) and sends each batch (at most
+``--batch-ms`` of arrivals) column-wise, which keeps up with a lockstep run far faster than real time.
+SIGINT/SIGTERM: stop subscribing, map what is queued, flush the .rrd, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import queue
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.bus import BusOptions, Reader, Writer, add_bus_arguments, bus_options, declare_alive, open_session
+from shared.contract import HEALTH, SERVICES, Health
+from shared.errors import UserError
+from shared.runtime import StopFlag, exit_with_parent, stop_on_signals
+from viewer.rr_out import MODES, Sink, ViewerError, default_mode, has_display
+
+SERVICE = "viewer"
+SUBSCRIBED: tuple[str, ...] = (
+    "state/main", "state/supply", "meas/main", "meas/supply", "est", "cmd/main", "cmd/supply", "mode", "faults",
+    *(HEALTH.format(service=s) for s in SERVICES),
+)
+
+
+@dataclass
+class BridgeOptions:
+    viewer: str = "save"
+    out: Path = Path(".")
+    scenario: Path | None = None
+    web_port: int = 9090
+    grpc_port: int = 9876
+    spawn_port: int = 9876
+    batch_ms: float = 100.0
+    health_hz: float = 1.0
+
+
+@dataclass
+class Counts:
+    received: int = 0
+    rejected: int = 0
+    rows: int = 0
+    batches: int = 0
+    last_stamp: float = 0.0
+    last_reject: str = ""
+
+
+def _station(scenario: Path | None) -> Any:
+    if scenario is None:
+        return None
+    from shared.offset import offset_from
+    from shared.scenario import load_scenario
+    from viewer.mapping import Station
+
+    return Station(offset_from(load_scenario(scenario).tables))
+
+
+class Bridge:
+    """Received samples → Rerun. Separate from the zenoh session so it can be driven directly."""
+
+    def __init__(self, rec: Any, station: Any) -> None:
+        from viewer.mapping import Mapper
+
+        self.rec = rec
+        self.mapper = Mapper(station)
+        self.counts = Counts()
+        if rec is not None:
+            from viewer import rr_out
+
+            rr_out.log_statics(rec, self.mapper.statics())
+
+    def process(self, received: list[Any]) -> int:
+        """Map and send one batch of :class:`shared.bus.Received` (arrival order). Returns rows sent."""
+        from viewer import rr_out
+
+        by_key: dict[str, list[Any]] = defaultdict(list)
+        stamps, arrivals = [], []
+        for r in received:
+            self.counts.received += 1
+            if r.msg is None:
+                self.counts.rejected += 1
+                self.counts.last_reject = r.reason
+                continue
+            by_key[r.suffix].append(r.msg)
+            stamps.append(r.msg.stamp)
+            arrivals.append(r.arrival_ns)
+        if not stamps:
+            return 0
+        self.counts.last_stamp = max(self.counts.last_stamp, max(stamps))
+        self.counts.batches += 1
+        if self.rec is None:
+            return 0
+        # wall_time of a row: when the data for that sim time arrived (interpolated within the batch)
+        order = np.argsort(stamps, kind="stable")
+        xs = np.asarray(stamps, dtype=np.float64)[order]
+        ys = np.asarray(arrivals, dtype=np.float64)[order]
+
+        def wall_of(t: np.ndarray) -> np.ndarray:
+            return np.interp(t, xs, ys).astype(np.int64)
+
+        n = 0
+        for suffix, msgs in by_key.items():
+            n += rr_out.send_rows(self.rec, self.mapper.add(suffix, msgs), wall_of=wall_of)
+        self.counts.rows += n
+        return n
+
+
+def _drain(reader: Reader, limit: int) -> list[Any]:
+    out = []
+    get = reader.events.get
+    while len(out) < limit:
+        try:
+            item = get(block=False)
+        except queue.Empty:
+            break
+        if item[1] is not None:  # StopFlag's wake-up is (suffix "", None)
+            out.append(reader.decode(*item))
+    return out
+
+
+def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
+         on_ready: Callable[[Sink], None] | None = None) -> int:
+    """Stream run ``bus.run_id`` into the viewer sink until ``stop`` is set."""
+    from viewer import rr_out
+    from viewer.blueprint import build_blueprint
+
+    if opts.viewer not in MODES:
+        raise UserError(f"--viewer {opts.viewer!r}: expected one of {', '.join(MODES)}")
+    station = _station(opts.scenario)
+    rec, sink = None, Sink("none")
+    if opts.viewer != "none":
+        rec = rr_out.new_recording(f"{bus.run_id}-{time.time_ns()}", name=f"shipsync {bus.run_id}")
+        try:
+            sink = rr_out.attach(rec, opts.viewer, build_blueprint(), out=opts.out / "run.rrd",
+                                 web_port=opts.web_port, grpc_port=opts.grpc_port, spawn_port=opts.spawn_port)
+        except (ViewerError, OSError) as exc:
+            raise UserError(f"--viewer {opts.viewer}: {exc}") from None
+    stopper = stop if stop is not None else StopFlag()
+    bridge = Bridge(rec, station)
+    try:
+        with open_session(bus) as session:
+            reader = Reader(session, bus.run_id, SUBSCRIBED)
+            stopper.events = reader.events
+            writer = Writer(session, bus.run_id)
+            token = declare_alive(session, bus.run_id, SERVICE)
+            if on_ready is not None:
+                on_ready(sink)
+            try:
+                _loop(bridge, reader, writer, stopper, opts)
+            finally:
+                reader.close()
+                # what arrived before the subscriptions went away is still shown
+                while batch := _drain(reader, 1 << 16):
+                    bridge.process(batch)
+                token.undeclare()
+                writer.close()
+    finally:
+        if rec is not None:
+            rec.flush()
+            rec.disconnect()
+        sink.close()
+    return 0
+
+
+def _loop(bridge: Bridge, reader: Reader, writer: Writer, stop: StopFlag, opts: BridgeOptions) -> None:
+    batch_s = opts.batch_ms / 1000.0
+    period = 1.0 / opts.health_hz if opts.health_hz > 0 else float("inf")
+    next_health = time.monotonic() + period
+    seq, last_received, last_t = 0, 0, time.monotonic()
+    while not stop:
+        try:
+            first = reader.events.get(timeout=min(batch_s, 0.1))
+        except queue.Empty:
+            first = None
+        if first is not None and first[1] is not None:
+            # collect for up to one batch window, then take whatever else is queued
+            deadline = time.monotonic() + batch_s
+            items = [reader.decode(*first)]
+            while not stop and (left := deadline - time.monotonic()) > 0:
+                try:
+                    item = reader.events.get(timeout=left)
+                except queue.Empty:
+                    break
+                if item[1] is not None:
+                    items.append(reader.decode(*item))
+            items += _drain(reader, 1 << 16)
+            bridge.process(items)
+        now = time.monotonic()
+        if now >= next_health:
+            next_health += period * max(1, int((now - next_health) / period) + 1)
+            seq += 1
+            c = bridge.counts
+            rate = (c.received - last_received) / max(now - last_t, 1e-9)
+            last_received, last_t = c.received, now
+            h = Health(stamp=c.last_stamp, source=SERVICE, seq=seq, service=SERVICE, rate_hz=rate,
+                       received=c.received, rejected=c.rejected, published=c.rows,
+                       detail=f"queued={reader.events.qsize()} batches={c.batches} viewer={opts.viewer}")
+            with contextlib.suppress(Exception):  # health is best effort; never stop viewing for it
+                writer.publish(HEALTH.format(service=SERVICE), h, h.stamp, 0)
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{v} is not within 1-65535")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="shipsync-viewer", description=__doc__.splitlines()[0])
+    p.add_argument("--viewer", choices=MODES, default=None,
+                   help="spawn | web | save | none (default: spawn with a display, else save)")
+    p.add_argument("--out", type=Path, default=Path("."), metavar="DIR", help="save mode: writes DIR/run.rrd")
+    p.add_argument("--scenario", type=Path, default=None, metavar="PATH",
+                   help="the run's scenario: gives the station (offset target), the true synchronization "
+                        "and observer errors, and the estimated main ship hull")
+    p.add_argument("--web-port", type=_port, default=9090, help="web mode: HTTP port (default 9090)")
+    p.add_argument("--grpc-port", type=_port, default=9876, help="web mode: gRPC port (default 9876)")
+    p.add_argument("--spawn-port", type=_port, default=9876, help="spawn mode: native viewer port (default 9876)")
+    p.add_argument("--batch-ms", type=float, default=100.0, metavar="MS",
+                   help="longest a message waits before it is sent to the viewer (default 100)")
+    add_bus_arguments(p)
+    return p
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not 1.0 <= args.batch_ms <= 1000.0:
+        parser.error(f"--batch-ms {args.batch_ms}: must be within [1, 1000]")
+    mode = args.viewer or default_mode()
+    if mode == "spawn" and not has_display():
+        print("shipsync-viewer: warning: no $DISPLAY or $WAYLAND_DISPLAY; the native viewer may not open",
+              file=sys.stderr)
+    opts = BridgeOptions(viewer=mode, out=args.out, scenario=args.scenario, web_port=args.web_port,
+                         grpc_port=args.grpc_port, spawn_port=args.spawn_port, batch_ms=args.batch_ms)
+    bus = bus_options(args, service=SERVICE)
+    exit_with_parent()
+
+    def ready(sink: Sink) -> None:
+        where = {"web": f"web viewer at {sink.url}", "save": f"saving to {sink.path}",
+                 "spawn": "streaming to the native viewer", "none": "no viewer (counting only)"}[sink.mode]
+        print(f"shipsync-viewer: run {bus.run_id}: {where}", file=sys.stderr, flush=True)
+
+    stop = StopFlag()
+    try:
+        with stop_on_signals(stop):
+            rc = main(bus, opts, stop=stop, on_ready=ready)
+    except UserError as exc:
+        print(f"shipsync-viewer: error: {exc}", file=sys.stderr)
+        return 2
+    if mode == "save":
+        print(f"shipsync-viewer: wrote {opts.out / 'run.rrd'}; open it with: rerun {opts.out / 'run.rrd'}",
+              file=sys.stderr, flush=True)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,204 @@
+"""Screenshot a page (the Rerun web viewer) in headless Chromium: ``python -m viewer.snapshot URL OUT.png``.
+
+Drives Chromium over the DevTools protocol on a pipe (``--remote-debugging-pipe``: NUL-terminated JSON
+on file descriptors 3 and 4), so no websocket client is needed. Waits until the page has drawn
+something other than its background, keeps the console messages, and always kills the browser it
+started. Chromium runs with a fresh profile, no GPU, no sandbox and no background networking.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import contextlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CHROMIUM_FLAGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run", "--no-default-browser-check",
+    "--remote-debugging-pipe",
+)
+
+
+class SnapshotError(RuntimeError):
+    """The browser could not be started, or the page did not render in time."""
+
+
+def find_chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@dataclass
+class Snapshot:
+    png: bytes
+    console: list[str] = field(default_factory=list)
+    exceptions: list[str] = field(default_factory=list)
+    title: str = ""
+    seconds: float = 0.0
+
+
+class _Pipe:
+    def __init__(self, proc: subprocess.Popen[bytes], to_chrome: int, from_chrome: int) -> None:
+        self.proc, self.w, self.r = proc, to_chrome, from_chrome
+        self.buf = b""
+        self.next_id = 0
+        self.events: list[dict[str, Any]] = []
+
+    def _read_one(self, deadline: float) -> dict[str, Any]:
+        import select
+
+        while b"\0" not in self.buf:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise SnapshotError("timed out waiting for the browser")
+            ready, _, _ = select.select([self.r], [], [], min(left, 0.5))
+            if ready:
+                chunk = os.read(self.r, 1 << 20)
+                if not chunk:
+                    raise SnapshotError(f"browser exited (code {self.proc.poll()})")
+                self.buf += chunk
+        msg, self.buf = self.buf.split(b"\0", 1)
+        return json.loads(msg)
+
+    def call(self, method: str, params: dict[str, Any] | None = None, *, session: str | None = None,
+             timeout: float = 30.0) -> dict[str, Any]:
+        self.next_id += 1
+        msg: dict[str, Any] = {"id": self.next_id, "method": method, "params": params or {}}
+        if session:
+            msg["sessionId"] = session
+        os.write(self.w, json.dumps(msg).encode() + b"\0")
+        deadline = time.monotonic() + timeout
+        while True:
+            reply = self._read_one(deadline)
+            if reply.get("id") == self.next_id:
+                if "error" in reply:
+                    raise SnapshotError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+            self.events.append(reply)
+
+    def drain(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        try:
+            while True:
+                self.events.append(self._read_one(deadline))
+        except SnapshotError as exc:
+            if "timed out" not in str(exc):
+                raise
+
+
+def _drawn(png: bytes) -> float:
+    """Fraction of pixels that differ from the most common colour (the page background)."""
+    import io
+
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(png)).convert("RGB").resize((160, 100))
+    colors = img.getcolors(160 * 100) or []
+    top = max(c for c, _ in colors) if colors else 160 * 100
+    return 1.0 - top / (160 * 100)
+
+
+def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float = 60.0, settle: float = 3.0,
+             min_drawn: float = 0.02, chromium: str | None = None) -> Snapshot:
+    """Load ``url``, wait until it has drawn at least ``min_drawn`` of its pixels and ``settle`` s more."""
+    exe = chromium or find_chromium()
+    if exe is None:
+        raise SnapshotError("no chromium on PATH (Debian: apt-get install chromium)")
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="shipsync-chromium-", ignore_cleanup_errors=True) as profile:
+        r_chrome, w_parent = os.pipe()   # parent → chrome (chrome reads fd 3)
+        r_parent, w_chrome = os.pipe()   # chrome → parent (chrome writes fd 4)
+
+        def child_fds() -> None:
+            import fcntl
+
+            # via fds ≥ 10 first, so that neither pipe end is clobbered when it already sits on 3 or 4
+            hi_r, hi_w = fcntl.fcntl(r_chrome, fcntl.F_DUPFD, 10), fcntl.fcntl(w_chrome, fcntl.F_DUPFD, 10)
+            os.dup2(hi_r, 3)
+            os.dup2(hi_w, 4)
+
+        proc = subprocess.Popen(
+            [exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={width},{height}", "about:blank"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+            pass_fds=(3, 4, r_chrome, w_chrome), preexec_fn=child_fds,
+        )
+        os.close(r_chrome)
+        os.close(w_chrome)
+        try:
+            pipe = _Pipe(proc, w_parent, r_parent)
+            deadline = t0 + timeout
+            targets = pipe.call("Target.getTargets")["targetInfos"]
+            page = next(t["targetId"] for t in targets if t["type"] == "page")
+            sid = pipe.call("Target.attachToTarget", {"targetId": page, "flatten": True})["sessionId"]
+            for domain in ("Page", "Runtime"):
+                pipe.call(f"{domain}.enable", session=sid)
+            pipe.call("Emulation.setDeviceMetricsOverride",
+                      {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False}, session=sid)
+            pipe.call("Page.navigate", {"url": url}, session=sid)
+            png = b""
+            while time.monotonic() < deadline:
+                pipe.drain(1.0)
+                png = base64.b64decode(pipe.call("Page.captureScreenshot", {"format": "png"}, session=sid)["data"])
+                if _drawn(png) >= min_drawn:
+                    pipe.drain(settle)
+                    png = base64.b64decode(
+                        pipe.call("Page.captureScreenshot", {"format": "png"}, session=sid)["data"])
+                    break
+            else:
+                raise SnapshotError(f"page drew less than {min_drawn:.0%} of its pixels in {timeout:.0f} s: {url}")
+            title = pipe.call("Runtime.evaluate", {"expression": "document.title", "returnByValue": True},
+                              session=sid)["result"].get("value", "")
+            snap = Snapshot(png=png, title=title, seconds=time.monotonic() - t0)
+            for ev in pipe.events:
+                if ev.get("method") == "Runtime.consoleAPICalled":
+                    args = ev["params"].get("args", [])
+                    snap.console.append(" ".join(str(a.get("value", a.get("description", ""))) for a in args))
+                elif ev.get("method") == "Runtime.exceptionThrown":
+                    snap.exceptions.append(ev["params"]["exceptionDetails"].get("text", ""))
+            return snap
+        finally:
+            os.close(w_parent)
+            os.close(r_parent)
+            # the browser's helper processes share its new session: end the whole group it leads
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+def cli(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m viewer.snapshot", description=__doc__.splitlines()[0])
+    p.add_argument("url")
+    p.add_argument("out", type=Path)
+    p.add_argument("--width", type=int, default=1600)
+    p.add_argument("--height", type=int, default=1000)
+    p.add_argument("--timeout", type=float, default=60.0)
+    p.add_argument("--settle", type=float, default=3.0, help="seconds to wait after the first drawing")
+    a = p.parse_args(argv)
+    try:
+        snap = snapshot(a.url, width=a.width, height=a.height, timeout=a.timeout, settle=a.settle)
+    except SnapshotError as exc:
+        print(f"snapshot: error: {exc}", file=sys.stderr)
+        return 1
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_bytes(snap.png)
+    print(json.dumps({"out": str(a.out), "seconds": round(snap.seconds, 1), "title": snap.title,
+                      "console": snap.console[-10:], "exceptions": snap.exceptions}, ensure_ascii=False))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -12,6 +12,11 @@
   health at 1 Hz), written in the ``shipsync sim`` layout. Timed: ``shipsync info`` (summary only),
   ``shipsync info --verify`` (every message read, CRCs checked) and ``shipsync replay --rate 0`` to a
   subscriber process that counts. Speed = recorded span / wall time; target ≥ 500×.
+* ``replay_timing``: ``replay --rate 1`` and ``--rate 10`` of a recording whose messages are 2–15 ms
+  apart, timed at a subscriber in this process: the error of every inter-message interval against the
+  recorded one (target p99 ≤ 2 ms at rate 1) and the total time against recorded span / rate. The
+  machine's load per core at the start is reported with it: timing on an overloaded machine says more
+  about the machine.
 """
 
 from __future__ import annotations
@@ -207,6 +212,66 @@ def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
     return res
 
 
+def _irregular_recording(path: Path, seconds: float) -> list[int]:
+    """Two keys at instants 2–15 ms apart (random, seeded); returns the log times in order."""
+    import random
+
+    from shared import contract as c
+    from shared.mcaplog import RunWriter
+
+    rng = random.Random(7)
+    t, k, times = 1_000_000_000, 0, []
+    with RunWriter(path, run_id="timing", scenario_name="irregular") as w:
+        while t < 1_000_000_000 + seconds * 1e9:
+            k += 1
+            t += rng.randrange(2_000_000, 15_000_000)
+            st = c.ShipState(t / 1e9, "plant-main", k, "main", (k * 1.0, 2.0, 0.1), (1.0, 0.0, 0.0))
+            w.write("state/main", "ShipState", c.encode(st), log_time_ns=t, publish_time_ns=t, sequence=k)
+            w.write("pose/main", c.POSE_KIND, c.pose_of(st).SerializeToString(), log_time_ns=t, publish_time_ns=t,
+                    sequence=None)
+            times += [t, t]
+    return times
+
+
+def bench_replay_timing(tmp: Path, seconds: float) -> dict[str, Any]:
+    """``replay --rate 1`` and ``--rate 10`` of an irregular recording, timed at a subscriber."""
+    import zenoh
+
+    from shared.bus import BusOptions, open_session
+
+    path = tmp / "irregular.mcap"
+    lts = _irregular_recording(path, seconds)
+    out: dict[str, Any] = {"messages": len(lts), "recorded_s": round((lts[-1] - lts[0]) / 1e9, 3),
+                           "target_p99_ms": 2.0, "load_per_core": round(os.getloadavg()[0] / (os.cpu_count() or 1), 2)}
+    for rate in (1.0, 10.0):
+        port = _free_port()
+        run_id = f"bench-timing-{os.getpid()}-{int(rate)}"
+        got: list[int] = []
+
+        def on(_s: Any, got: list[int] = got) -> None:
+            got.append(time.perf_counter_ns())  # one network thread calls this: no lock needed
+
+        with open_session(BusOptions(run_id=run_id, listen=(f"tcp/127.0.0.1:{port}",))) as s:
+            sub = s.declare_subscriber(f"shipsync/{run_id}/**", zenoh.handlers.Callback(on, indirect=False))
+            subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", str(rate), "--no-progress",
+                            "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, check=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            time.sleep(0.3)
+            sub.undeclare()
+        got.sort()
+        if len(got) != len(lts):
+            out[f"rate_{rate:g}"] = {"error": f"received {len(got)} of {len(lts)}"}
+            continue
+        errs = sorted(abs((got[i] - got[i - 1]) - (lts[i] - lts[i - 1]) / rate) / 1e6 for i in range(1, len(got)))
+        took = (got[-1] - got[0]) / 1e9
+        out[f"rate_{rate:g}"] = {
+            "interval_error_ms": {"p50": round(errs[len(errs) // 2], 3), "p99": round(errs[int(0.99 * len(errs))], 3),
+                                  "max": round(errs[-1], 3)},
+            "took_s": round(took, 3), "expected_s": round((lts[-1] - lts[0]) / 1e9 / rate, 3),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--messages", type=int, default=1_000_000, help="logger benchmark message count")
@@ -217,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         args.messages, args.hours = 100_000, 0.1
     with tempfile.TemporaryDirectory(prefix="bench-logging-") as d:
         tmp = Path(d)
-        out = {"logger": bench_logger(args.messages, tmp), "read": bench_read(args.hours, tmp)}
+        out = {"logger": bench_logger(args.messages, tmp), "read": bench_read(args.hours, tmp),
+               "replay_timing": bench_replay_timing(tmp, 3.0 if args.quick else 10.0)}
     json.dump(out, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0

@@ -199,11 +199,12 @@ def render(res: dict[str, Any], command: str) -> str:
         "  as good as synchronizing with it.",
         "- **The current costs every law a steady offset of metres.** Neither (6) nor the baseline has",
         "  integral action or a disturbance estimate, so the supply ship settles where K_p e balances the",
-        "  current's force. In the station-keeping current the model gives (no simulation, see",
-        "  `current_offsets()`), for law (2), K_p⁻¹ times the force on a ship at rest over ground,",
-        f"  ν_r = −Jᵀv_c: {off['full-state'][0]:.1f} m and {off['full-state'][1]:.1f}° in heading; for the sync"
-        f" law {off['sync'][0]:.1f} m and {off['sync'][1]:.1f}°,",
-        "  further out because the observers (7)–(10) model the undisturbed closed loop: a constant e is",
+        "  current's force. In the station-keeping current the model gives (no simulation: see",
+        "  `current_offsets()` in `benchmarks/compare_baseline.py`), for law (2), K_p⁻¹ times the force",
+        f"  on a ship at rest over ground (ν_r = −Jᵀv_c): {off['full-state'][0]:.1f} m and"
+        f" {off['full-state'][1]:.1f}° in heading;",
+        f"  for the sync law {off['sync'][0]:.1f} m and {off['sync'][1]:.1f}°, further out because the"
+        " observers (7)–(10) model the undisturbed closed loop: a constant e is",
         "  not an equilibrium of that model, so ê̇ and η̂̇_m settle at a steady bias (ê̇ = −L_1ẽ ≠ 0) that",
         "  the law feeds back. The full-state and sync columns sit on these figures (plus the bias",
         "  force's share). Removing the offset needs integral action or a bias estimate in the observer",

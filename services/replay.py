@@ -551,9 +551,14 @@ class Regression:
                     for suffix, data, seq in self.feed.get(k, ()):
                         writer.raw_put(suffix, data, seq, k * self.dt, k)
                     mine = writer.take_puts()
-                    writer.control(TICK, Tick(k * self.dt, self.SELF, k, k, expect), k)
-                    expect = mine + self._acks(acks, ack_reader, k, children)
-                writer.control(TICK, Tick((self.last_tick + 1) * self.dt, self.SELF, self.last_tick + 1,
+                    t = Tick(k * self.dt, "clock", k, k, expect)  # this process is the run's clock
+
+                    def send(t: Tick = t) -> None:
+                        writer.control(TICK, t, t.k)
+
+                    send()
+                    expect = mine + self._acks(acks, ack_reader, k, children, send)
+                writer.control(TICK, Tick((self.last_tick + 1) * self.dt, "clock", self.last_tick + 1,
                                           self.last_tick + 1, expect, stop=True), self.last_tick + 1)
                 wall = time.perf_counter() - t0
                 fresh = self._collect(out_reader)
@@ -593,12 +598,14 @@ class Regression:
                 parts.append(f"{name}: {lines[-1]}")
         return ("; " + "; ".join(parts)) if parts else ""
 
-    def _acks(self, acks: Any, reader: Any, k: int, children: dict[str, subprocess.Popen[str]]) -> list[Any]:
+    def _acks(self, acks: Any, reader: Any, k: int, children: dict[str, subprocess.Popen[str]],
+              tick: Callable[[], None]) -> list[Any]:
         import queue
 
         pending = set(self.services)
         puts: list[Any] = []
         deadline = time.monotonic() + 30.0
+        resend = time.monotonic() + 1.0
         while pending:
             try:
                 suffix, sample = acks.get(timeout=0.2)
@@ -608,7 +615,10 @@ class Regression:
                     raise UserError(f"--rerun: {dead} died at tick {k}{self._tail(children)}") from None
                 if time.monotonic() > deadline:
                     raise UserError(f"--rerun: tick {k}: no acknowledgement from {', '.join(sorted(pending))} "
-                                    "within 30 s") from None
+                                    f"within 30 s{self._tail(children)}") from None
+                if time.monotonic() > resend:  # a tick lost on the way (a late subscription) is put again
+                    resend = time.monotonic() + 1.0
+                    tick()
                 continue
             a = reader.decode(suffix, sample).msg
             if a is not None and a.k == k and a.service in pending:

@@ -399,10 +399,15 @@ def run(args: argparse.Namespace) -> int:
                          + (f" (not alive: {', '.join(missing)})" if missing else ""))
             run_start = time.monotonic()
             if args.clock == "realtime":
-                from shared.lockstep import announce_start
+                from shared.lockstep import ClockOptions, announce_start
 
+                # let the newest subscriptions' routes settle (see shared.lockstep), then start soon
+                defaults = ClockOptions(last_tick=0, dt=sc.dt)
+                if stop.wait(defaults.settle_s):
+                    raise KeyboardInterrupt
                 writer = Writer(session, run_id)
-                announce_start(writer, time.time_ns() + 100_000_000, LAUNCHER)
+                announce_start(writer, time.time_ns() + round(defaults.start_delay_s * 1e9), LAUNCHER)
+                writer.close()
             dt = sc.dt
             finished_at: float | None = None
             while True:

@@ -43,7 +43,7 @@ import math
 import random
 import zlib
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from shared.contract import POSE_KIND, ContractError, FaultEvent, ShipState, decode, encode, kind_for_suffix
@@ -107,7 +107,7 @@ class Fault:
     delay_s: float = 0.0
     jitter_s: float = 0.0
     hold_s: float = 1.0
-    where: str = ""  # where it was configured, for messages
+    where: str = field(default="", compare=False)  # where it was configured, for messages
 
     def matches(self, suffix: str) -> bool:
         return fnmatch.fnmatchcase(suffix, self.key)
@@ -494,6 +494,8 @@ class FaultedRun:
     predicted_ticks: int                         # observer estimates made without correction
     alarms: dict[str, int]                       # plant service -> stale-command alarms raised
     max_info_age_s: float                        # oldest the controller's information got
+    wire: dict[str, int]                         # key -> messages that reached the bus (after the faults)
+    final_separation_m: float = math.nan         # centre to centre at the end
 
 
 def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, health: bool = True,
@@ -523,11 +525,16 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
     wire: list[tuple[str, bytes, int, int]] = []
     events: list[FaultEvent] = []
 
+    on_wire: dict[str, int] = {}
+
     def raw(suffix: str, payload: bytes, seq: int, t: float, k: int) -> None:
         wire.append((suffix, payload, seq, k))
+        on_wire[suffix] = on_wire.get(suffix, 0) + 1
 
     def emit(ev: FaultEvent, t: float, k: int) -> None:
         events.append(ev)
+        key = FAULT_KEY.format(service=ev.source)
+        on_wire[key] = on_wire.get(key, 0) + 1
 
     layers = {name: FaultLayer(raw, faults, seed=sc.seed, service=name, emit=emit) for name in nodes}
     counters: dict[str, int] = {}
@@ -576,7 +583,7 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
                 layer(HEALTH.format(service=name), encode(Health(t, name, hseq, name)), hseq, t, k)
         for suffix, payload, _seq, kk in wire:
             for name in receivers.get(suffix, ()):
-                if crash_k.get(name, -1) >= kk:  # put before a restarted process could have heard it
+                if kk <= crash_k.get(name, -1) <= k:  # put before a restarted process could hear it
                     continue
                 msg, _why = validators[name].check_payload(suffix, payload, kk)
                 if msg is not None:
@@ -589,4 +596,6 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
     metrics = acc.result(0.0)
     rejected = {name: {r: n for r, n in v.counts.items() if n} for name, v in validators.items()}
     alarms = {name: nodes[name].alarms for name in nodes if name.startswith("plant-")}  # type: ignore[attr-defined]
-    return FaultedRun(metrics, modes, events, rejected, predicted, alarms, max_age)
+    sm, ss = states["main"].eta, states["supply"].eta
+    return FaultedRun(metrics, modes, events, rejected, predicted, alarms, max_age, on_wire,
+                      math.hypot(ss[0] - sm[0], ss[1] - sm[1]))

@@ -45,7 +45,8 @@ class ClockOptions:
     ack_timeout_s: float = 30.0             # longest wait for a tick's acknowledgements
     max_speed: float = 0.0                  # lockstep pacing, sim s per wall s (0 = as fast as it goes)
     health_every: int = 10
-    start_delay_s: float = 0.1              # real time: epoch = when all are alive + this
+    start_delay_s: float = 0.1              # real time: epoch = when all are alive and settled + this
+    settle_s: float = 0.2                   # after everyone is alive, before tick 0 / the start (see below)
     relevant: frozenset[str] | None = None  # keys stepped services read; other puts are not expected
     rejoin_timeout_s: float = 0.0           # > 0: a stepped service that goes away may come back (a
     #                                         restart) within this long; the clock re-puts its tick
@@ -194,7 +195,9 @@ class Clock:
                 with stop_on_signals(self.stop):
                     everyone = tuple(dict.fromkeys((*o.stepped, *o.wait_for)))
                     self._wait_alive(alive, everyone)
-                    if self.stop:
+                    # a subscription is matched a little before zenoh routes data to it: puts made within
+                    # tens of ms after a subscriber appears can vanish, so let the routes settle first
+                    if self.stop or self.stop.wait(o.settle_s):
                         return 0
                     return self._ticks(alive, everyone)
             finally:
@@ -258,7 +261,7 @@ class Clock:
             try:
                 with stop_on_signals(self.stop):
                     self._wait_alive(alive, tuple(dict.fromkeys((*o.stepped, *o.wait_for))))
-                    if self.stop:
+                    if self.stop or self.stop.wait(o.settle_s):
                         return 0
                     epoch_ns = time.time_ns() + round(o.start_delay_s * 1e9)
                     announce_start(writer, epoch_ns, "clock")

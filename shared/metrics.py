@@ -80,7 +80,8 @@ class MetricsAccumulator:
             "realtime_factor": duration / wall_s if wall_s > 0 else math.inf,
             "final_error_xy_m": math.hypot(self.final_e[0], self.final_e[1]),
             "final_error_psi_deg": math.degrees(abs(self.final_e[2])),
-            "max_error_xy_m": self.max_xy,
+            # over the evaluation window: NaN, like the RMS, when the run ends before the window opens
+            "max_error_xy_m": self.max_xy if self.n_eval else math.nan,
             "rms_error_xy_m": math.sqrt(self.sq / self.n_eval) if self.n_eval else math.nan,
             "min_separation_m": self.min_sep,
             "final_observer_error_m": obs,

@@ -57,6 +57,7 @@ class Limits:
     accel: float = 1.0e5           # m/s², rad/s²
     force: float = 1.0e12          # N, N·m
     age_s: float = 1.0e7           # Estimate.meas_age_s
+    stamp_s: float = 1.0e9         # sim time (30 years)
 
 
 def _within(v: tuple[float, float, float], lin: float, ang: float) -> bool:
@@ -174,7 +175,7 @@ class InputValidator:
         return None
 
     def _tick(self, suffix: str, m: Any) -> str | None:
-        if m.k < 0 or abs(m.stamp - m.k * self.dt) > 1e-6 * max(1.0, m.stamp):
+        if not 0 <= m.k <= self.lim.stamp_s / self.dt or abs(m.stamp - m.k * self.dt) > 1e-6 * max(1.0, m.stamp):
             return f"tick {m.k} stamped {m.stamp!r}"
         return None
 
@@ -197,8 +198,10 @@ class InputValidator:
         if why:
             return self._reject("range", why)
         stamp, seq = msg.stamp, msg.seq
+        if not 0.0 <= stamp <= self.lim.stamp_s:
+            return self._reject("range", f"stamp {stamp!r} s")
         n = stamp / self.dt
-        if stamp < 0.0 or abs(n - round(n)) > 1e-6 * max(1.0, n):
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
             return self._reject("range", f"stamp {stamp!r} is not on the {self.dt:g} s tick grid")
         if seq < 0:
             return self._reject("range", f"seq {seq}")

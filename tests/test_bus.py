@@ -84,12 +84,14 @@ def pair() -> Iterator[tuple[Any, Any, str]]:
 
 
 def settle(writer: Writer, suffix: str, timeout: float = 5.0) -> None:
-    """Wait until the remote subscription is known to the publisher (so no put goes nowhere)."""
+    """Wait until the remote subscription is known to the publisher, then a little more: zenoh reports
+    the match slightly before it routes data to the new subscriber."""
     pub = writer.publisher(suffix)
     deadline = time.monotonic() + timeout
     while not pub.matching_status and time.monotonic() < deadline:
         time.sleep(0.01)
     assert pub.matching_status, f"no subscriber matched {suffix}"
+    time.sleep(0.2)
 
 
 def test_default_config_is_peer_on_loopback_without_multicast() -> None:

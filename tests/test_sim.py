@@ -36,8 +36,11 @@ def _sim(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper scenario cut to 60 s, its evaluation window moved to 30 s so the window metrics exist."""
     out = tmp_path_factory.mktemp("sim")
-    r = _sim(str(PAPER), "--duration", str(DURATION), "--out", str(out))
+    sc = out / "paper-short.toml"
+    sc.write_text(f'base = "{PAPER}"\n[evaluation]\nstart_s = 30.0\n', encoding="utf-8")
+    r = _sim(str(sc), "--duration", str(DURATION), "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "final_error_xy_m" in r.stdout  # the summary table
     return out
@@ -53,6 +56,7 @@ def test_metrics_json_has_every_key(run_dir: Path) -> None:
     for k in KEYS[4:-1]:
         assert isinstance(m[k], float) and math.isfinite(m[k]), k
     assert m["final_error_xy_m"] < 45.0  # 60 s in, it is on its way from 45 m off station
+    assert m["final_error_xy_m"] <= m["rms_error_xy_m"] <= m["max_error_xy_m"]  # still converging
     assert len(m["state_digest"]) == 64 and int(m["state_digest"], 16) >= 0
 
 
@@ -122,6 +126,8 @@ def test_seed_override_and_no_outputs(tmp_path: Path) -> None:
     assert r.stdout == ""
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["seed"] == 7 and m["steps"] == 51
+    # 5 s never reach the paper's evaluation window (from 600 s): no figure rather than a fake 0
+    assert math.isnan(m["max_error_xy_m"]) and math.isnan(m["rms_error_xy_m"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
 
 

@@ -83,7 +83,10 @@ class _Pipe:
         os.write(self.w, json.dumps(msg).encode() + b"\0")
         deadline = time.monotonic() + timeout
         while True:
-            reply = self._read_one(deadline)
+            try:
+                reply = self._read_one(deadline)
+            except SnapshotError as exc:
+                raise SnapshotError(f"{method}: {exc}") from None
             if reply.get("id") == self.next_id:
                 if "error" in reply:
                     raise SnapshotError(f"{method}: {reply['error']}")
@@ -150,13 +153,18 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
                       {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False}, session=sid)
             pipe.call("Page.navigate", {"url": url}, session=sid)
             png = b""
+            def shot() -> bytes:
+                # a software-rendered frame of a big recording can take long on a loaded machine
+                left = max(10.0, deadline - time.monotonic())
+                reply = pipe.call("Page.captureScreenshot", {"format": "png"}, session=sid, timeout=left)
+                return base64.b64decode(reply["data"])
+
             while time.monotonic() < deadline:
                 pipe.drain(1.0)
-                png = base64.b64decode(pipe.call("Page.captureScreenshot", {"format": "png"}, session=sid)["data"])
+                png = shot()
                 if _drawn(png) >= min_drawn:
                     pipe.drain(settle)
-                    png = base64.b64decode(
-                        pipe.call("Page.captureScreenshot", {"format": "png"}, session=sid)["data"])
+                    png = shot()
                     break
             else:
                 raise SnapshotError(f"page drew less than {min_drawn:.0%} of its pixels in {timeout:.0f} s: {url}")

@@ -1,0 +1,269 @@
+"""The fault layer (shared/faults.py): configuration, each fault kind on a recorded put path, the
+in-process faulted loop. Real processes: tests/test_fault_suite.py."""
+
+from __future__ import annotations
+
+import math
+import random
+from pathlib import Path
+
+import pytest
+
+from shared.contract import Command, FaultEvent, Measurement, decode, encode
+from shared.errors import ScenarioError
+from shared.faults import (
+    KINDS,
+    Fault,
+    FaultLayer,
+    corrupt,
+    fault_from_table,
+    load_faults,
+    parse_fault,
+    run_faulted,
+)
+from shared.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+DT = 0.1
+
+
+class Wire:
+    """A put path that records what reaches the bus: (suffix, payload, seq, t, k)."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes, int, float, int]] = []
+        self.events: list[FaultEvent] = []
+
+    def __call__(self, suffix: str, payload: bytes, seq: int, t: float, k: int) -> None:
+        self.puts.append((suffix, payload, seq, t, k))
+
+    def emit(self, ev: FaultEvent, t: float, k: int) -> None:
+        self.events.append(ev)
+
+
+def meas(k: int, ship: str = "main") -> Measurement:
+    return Measurement(k * DT, f"sensor-{ship}", k, ship, (10.0 + k, 50.0 - k, 0.1), 0)
+
+
+def drive(faults: list[Fault], n: int = 1000, seed: int = 1, keys: tuple[str, ...] = ("meas/main",)
+          ) -> tuple[Wire, FaultLayer]:
+    """Put n ticks of measurements through a layer, calling its tick hook first as the runtime does."""
+    wire = Wire()
+    layer = FaultLayer(wire, faults, seed=seed, service="sensor-main", emit=wire.emit)
+    for k in range(1, n + 1):
+        layer.tick(k * DT, k)
+        for key in keys:
+            m = meas(k, key.rsplit("/", 1)[1])
+            layer(key, encode(m), m.seq, k * DT, k)
+    return wire, layer
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text", [
+    "outage,key=meas/*,start_s=10,end_s=20",
+    "drop,key=meas/supply,p=0.3",
+    "burst,key=est,p_enter=0.05,p_exit=0.25,loss_bad=0.9,start_s=5",
+    "freeze,key=meas/main,start_s=20,end_s=25",
+    "corrupt,key=cmd/supply,p=0.2,mode=flip,flips=3",
+    "duplicate,key=*,p=0.1,copies=2",
+    "delay,key=est,delay_s=0.5,jitter_s=0.1",
+    "reorder,key=meas/*,p=0.2,hold_s=2",
+])
+def test_parse_fault_round_trips_through_describe(text: str) -> None:
+    f = parse_fault(text)
+    assert f.kind == text.split(",")[0]
+    assert parse_fault(f.describe()) == f
+
+
+@pytest.mark.parametrize(("text", "where", "why"), [
+    ("smash,key=est", "kind", "must be one of"),
+    ("drop,key=est", "p", "required key for a drop fault is missing"),
+    ("drop,key=est,p=1.5", "p", "must be a probability"),
+    ("drop,key=est,p=0.1,q=3", "q", "unknown key for a drop fault"),
+    ("delay,key=est,delay_s=-1", "delay_s", "must be ≥ 0"),
+    ("outage,key=meas/*", "", "needs a window"),
+    ("drop,key=est,p=0.1,start_s=20,end_s=10", "end_s", "must be after start_s"),
+    ("drop,key=bogus/thing,p=0.1", "key", "not a key of the bus contract"),
+    ("corrupt,key=est,mode=melt", "mode", "must be one of"),
+    ("duplicate,key=est,copies=2.5", "copies", "expected an integer"),
+    ("drop,key=est,p", "", "expected param=value"),
+])
+def test_bad_fault_strings_name_the_key_and_the_reason(text: str, where: str, why: str) -> None:
+    with pytest.raises(ScenarioError) as err:
+        parse_fault(text)
+    assert err.value.file == "--fault"
+    assert err.value.key.endswith(where)
+    assert why in err.value.reason
+
+
+def test_scenario_faults_are_validated_at_load_with_file_and_key(tmp_path: Path) -> None:
+    good = tmp_path / "good.toml"
+    good.write_text('base = "%s"\nname = "g"\n\n[[faults]]\nkind = "drop"\nkey = "meas/*"\np = 0.2\n'
+                    % (ROOT / "scenarios" / "faults.toml"))
+    sc = load_scenario(good)
+    (f,) = load_faults(sc.faults, file=sc.path)
+    assert (f.kind, f.key, f.p) == ("drop", "meas/*", 0.2)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "b"\nduration_s = 10\n\n[[faults]]\nkind = "drop"\nkey = "meas/*"\np = 2\n')
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(bad)
+    assert err.value.file == str(bad)
+    assert err.value.key == "faults[0].p"
+    assert "probability" in err.value.reason
+
+
+def test_every_kind_has_a_table_form() -> None:
+    for kind in KINDS:
+        raw = {"kind": kind, "key": "est", "start_s": 1.0, "end_s": 2.0}
+        extra = {"drop": {"p": 0.5}, "burst": {"p_enter": 0.1, "p_exit": 0.5}, "delay": {"delay_s": 0.2},
+                 "reorder": {"p": 0.5}}.get(kind, {})
+        f = fault_from_table({**raw, **extra}, file="x.toml", where="faults[0]")
+        assert f.kind == kind and f.where == "x.toml: faults[0]"
+
+
+# --------------------------------------------------------------------------------------------
+# the kinds
+# --------------------------------------------------------------------------------------------
+
+def test_outage_loses_exactly_the_window() -> None:
+    wire, layer = drive([parse_fault("outage,key=meas/main,start_s=10,end_s=20")], n=300)
+    put_ks = {p[4] for p in wire.puts}
+    lost = set(range(1, 301)) - put_ks
+    assert lost == set(range(100, 200))  # [10 s, 20 s) at 10 Hz
+    assert len(wire.events) == 100 and all(e.kind == "outage" and e.key == "meas/main" for e in wire.events)
+    assert layer.counts["outage"] == 100
+
+
+def test_drop_rate_and_determinism() -> None:
+    f = [parse_fault("drop,key=meas/*,p=0.3")]
+    wire, _ = drive(f, n=4000)
+    rate = 1 - len(wire.puts) / 4000
+    assert abs(rate - 0.3) < 4 * math.sqrt(0.3 * 0.7 / 4000)  # 4 σ of a binomial
+    again, _ = drive(f, n=4000)
+    other, _ = drive(f, n=4000, seed=2)
+    assert [p[2] for p in again.puts] == [p[2] for p in wire.puts]  # same seed: same losses
+    assert [p[2] for p in other.puts] != [p[2] for p in wire.puts]
+    # the event stream says which were lost
+    lost = {int(e.detail.split()[1]) for e in wire.events}
+    assert lost == set(range(1, 4001)) - {p[2] for p in wire.puts}
+
+
+def test_faults_act_only_on_matching_keys_inside_their_window() -> None:
+    f = [parse_fault("drop,key=meas/supply,p=1,start_s=5,end_s=6")]
+    wire, _ = drive(f, n=100, keys=("meas/main", "meas/supply"))
+    lost = [(s, k) for s in ("meas/main", "meas/supply") for k in range(1, 101)
+            if (s, k) not in {(p[0], p[4]) for p in wire.puts}]
+    assert lost == [("meas/supply", k) for k in range(50, 60)]
+
+
+def test_gilbert_elliott_bursts() -> None:
+    p_enter, p_exit = 0.02, 0.2
+    wire, _ = drive([parse_fault(f"burst,key=meas/main,p_enter={p_enter},p_exit={p_exit}")], n=20000)
+    got = {p[2] for p in wire.puts}
+    lost = [k not in got for k in range(1, 20001)]
+    runs, n = [], 0
+    for x in lost:
+        if x:
+            n += 1
+        elif n:
+            runs.append(n)
+            n = 0
+    loss = sum(lost) / len(lost)
+    stationary = p_enter / (p_enter + p_exit)  # time in the bad state, which loses everything
+    assert abs(loss - stationary) < 0.25 * stationary
+    mean_run = sum(runs) / len(runs)
+    assert abs(mean_run - 1 / p_exit) < 0.2 / p_exit  # geometric sojourn in the bad state
+    # bursty, not independent: an independent drop at that rate would make runs of ~1.1
+    assert mean_run > 3
+
+
+def test_delay_is_sim_time_on_the_tick_grid() -> None:
+    wire, _ = drive([parse_fault("delay,key=meas/main,delay_s=0.5,jitter_s=0.25")], n=500)
+    lag = [p[4] - p[2] for p in wire.puts]  # release tick − put tick (seq = put tick here)
+    assert min(lag) >= 5 and max(lag) <= 8  # ceil((0.5 … 0.75) / 0.1)
+    assert len(set(lag)) > 1
+    assert all(p[3] == pytest.approx(p[4] * DT) for p in wire.puts)  # released with the release tick
+    held = [e for e in wire.events if e.kind == "delay"]
+    assert len(held) == 500
+    assert all(0.5 <= float(e.detail.split()[3]) <= 0.75 for e in held)
+
+
+def test_duplicate_and_reorder() -> None:
+    wire, _ = drive([parse_fault("duplicate,key=meas/main,p=1,copies=2,start_s=1,end_s=1.3")], n=20)
+    seqs = [p[2] for p in wire.puts]
+    assert seqs.count(10) == 3 and seqs.count(12) == 3 and seqs.count(13) == 1
+    wire, _ = drive([parse_fault("reorder,key=meas/main,p=1,start_s=1,end_s=1.05")], n=20)
+    seqs = [p[2] for p in wire.puts]
+    assert seqs[8:12] == [9, 11, 10, 12]  # seq 10 held back behind 11
+    assert sorted(seqs) == list(range(1, 21))
+    # with no next message the held one goes out after hold_s
+    wire = Wire()
+    layer = FaultLayer(wire, [parse_fault("reorder,key=est,p=1,hold_s=0.3")], seed=1, service="observer")
+    layer("est", b"x", 1, 0.0, 0)
+    for k in range(1, 4):
+        layer.tick(k * DT, k)
+        assert (len(wire.puts) == 1) == (k == 3)
+
+
+def test_corrupt_flips_or_truncates() -> None:
+    rng = random.Random(3)
+    payload = encode(meas(7))
+    for flips in (1, 3):
+        out, how = corrupt(payload, rng, "flip", flips)
+        diff = sum(bin(a ^ b).count("1") for a, b in zip(payload, out, strict=True))
+        assert len(out) == len(payload) and 1 <= diff <= flips and "flipped" in how
+    out, how = corrupt(payload, rng, "truncate", 1)
+    assert len(out) < len(payload) and payload.startswith(out) and "truncated" in how
+    wire, _ = drive([parse_fault("corrupt,key=meas/main,p=0.5,mode=any")], n=400)
+    bad = [p for p in wire.puts if p[1] != encode(meas(p[2]))]
+    events = [e for e in wire.events if e.kind == "corrupt"]
+    assert len(bad) == len(events) and 150 < len(bad) < 250
+
+
+def test_freeze_repeats_the_last_value_with_fresh_stamps() -> None:
+    wire, _ = drive([parse_fault("freeze,key=meas/main,start_s=2,end_s=3")], n=40)
+    got = {p[2]: decode("Measurement", p[1]) for p in wire.puts}
+    frozen = meas(19).eta
+    for k in range(20, 30):
+        m = got[k]
+        assert m.eta == frozen and m.seq == k and m.stamp == pytest.approx(k * DT)
+    assert got[30].eta == meas(30).eta and got[19].eta == frozen
+    # a command freezes the same way (another schema)
+    wire = Wire()
+    layer = FaultLayer(wire, [parse_fault("freeze,key=cmd/supply,start_s=0.2")], seed=1, service="controller")
+    for k in range(5):
+        c = Command(k * DT, "controller", k + 1, "supply", (k, 0.0, 0.0), (float(k), 0.0, 0.0))
+        layer("cmd/supply", encode(c), c.seq, k * DT, k)
+    taus = [decode("Command", p[1]).tau[0] for p in wire.puts]
+    assert taus == [0.0, 1.0, 1.0, 1.0, 1.0]
+
+
+# --------------------------------------------------------------------------------------------
+# the faulted loop in one process
+# --------------------------------------------------------------------------------------------
+
+def test_fault_free_faulted_loop_equals_the_one_process_sim() -> None:
+    from services.sim import simulate
+
+    sc = load_scenario(ROOT / "scenarios" / "faults.toml").with_overrides(duration_s=20.0)
+    ref, _ = simulate(sc, None, mcap=False)
+    run = run_faulted(sc, [])
+    assert run.metrics["state_digest"] == ref["state_digest"]
+    assert run.events == [] and all(not v for v in run.rejected.values())
+
+
+def test_faulted_loop_is_deterministic_and_faults_change_the_run() -> None:
+    sc = load_scenario(ROOT / "scenarios" / "faults.toml").with_overrides(duration_s=20.0)
+    f = [parse_fault("drop,key=meas/*,p=0.3,start_s=5"), parse_fault("delay,key=est,delay_s=0.3,jitter_s=0.2")]
+    a, b = run_faulted(sc, f), run_faulted(sc, f)
+    assert a.metrics["state_digest"] == b.metrics["state_digest"]
+    assert [(e.key, e.kind, e.detail) for e in a.events] == [(e.key, e.kind, e.detail) for e in b.events]
+    assert a.metrics["state_digest"] != run_faulted(sc, []).metrics["state_digest"]
+    c = run_faulted(sc, f, seed=99)
+    assert c.metrics["state_digest"] != a.metrics["state_digest"]
+    # what reached the bus: the sensors' puts less what was dropped
+    drops = {k: sum(1 for e in a.events if e.kind == "drop" and e.key == k) for k in ("meas/main", "meas/supply")}
+    assert all(a.wire[k] == sc.steps - drops[k] for k in drops)  # sensors put from tick 1

@@ -1,0 +1,156 @@
+"""shared.runtime: the real-time loop (absolute deadlines, health, stop), with a small fake node."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from shared.bus import BusOptions, Reader, Writer, open_session
+from shared.contract import Measurement
+from shared.runtime import (
+    LoopOptions,
+    StopFlag,
+    default_phase_s,
+    percentile,
+    producer_of,
+    run_service,
+    same_period_inputs,
+)
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Ticker:
+    """A sensor-like node without inputs: records when each tick is stepped, publishes a measurement."""
+
+    service = "sensor-main"
+    inputs: tuple[str, ...] = ()
+    outputs = ("meas/main",)
+
+    def __init__(self) -> None:
+        self.steps: list[tuple[int, int]] = []  # (k, wall ns)
+
+    def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+        self.steps.append((k, time.time_ns()))
+        return [("meas/main", Measurement(k * 0.02, self.service, k + 1, "main", (float(k), 0.0, 0.0)))]
+
+
+def test_phases_put_the_chain_in_order() -> None:
+    period = 0.01
+    order = ["sensor-main", "observer", "controller", "plant-supply"]
+    phases = [default_phase_s(s, period) for s in order]
+    assert phases == sorted(phases) and len(set(phases)) == 4
+    assert phases[-1] <= period / 2  # measurement → thrust within the same period
+    assert default_phase_s("helm", period) < default_phase_s("plant-main", period)
+    assert default_phase_s("plant-main", 0.002) < 0.002  # 500 Hz still fits
+    assert producer_of("cmd/supply") == "controller" and producer_of("cmd/main") == "helm"
+    assert same_period_inputs("observer", ("meas/main", "meas/supply")) == ("meas/main", "meas/supply")
+    assert same_period_inputs("controller", ("est",)) == ("est",)
+    assert same_period_inputs("plant-supply", ("cmd/supply",)) == ("cmd/supply",)
+    assert same_period_inputs("sensor-main", ("state/main",)) == ()  # the plant runs later: last period's
+    assert same_period_inputs("helm", ("state/main",)) == ()
+
+
+def test_percentile_nearest_rank() -> None:
+    v = [float(i) for i in range(1, 101)]
+    assert (percentile(v, 50), percentile(v, 99), percentile(v, 100)) == (50.0, 99.0, 100.0)
+    assert percentile([], 99) == 0.0 and percentile([3.0], 1) == 3.0
+
+
+def test_realtime_loop_steps_every_tick_on_absolute_deadlines(tmp_path: Path) -> None:
+    port = free_port()
+    run = f"rt{port}"
+    node = Ticker()
+    tick_hz, last = 50.0, 30
+    start = time.time() + 0.5
+    opts = LoopOptions(clock="realtime", tick_hz=tick_hz, last_tick=last, health_every=10, start_at=start,
+                       stats_path=str(tmp_path / "stats.json"))
+    got: list[Any] = []
+    with open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",))) as spy:
+        reader = Reader(spy, run, ("meas/main", "health/sensor-main"),
+                        handler=lambda s, smp: got.append(reader.decode(s, smp)))
+        result: list[int] = []
+        t = threading.Thread(target=lambda: result.append(run_service(
+            node, BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)), opts, log=lambda _l: None)))
+        t.start()
+        t.join(timeout=20)
+        assert not t.is_alive()
+        time.sleep(0.2)
+    assert result == [0]
+    assert [k for k, _ in node.steps] == list(range(last + 1))  # every tick once, in order, none skipped
+    phase_ns = default_phase_s(node.service, 1 / tick_hz) * 1e9
+    for k, wall in node.steps:  # never before its deadline (absolute: no drift, whatever the overruns)
+        assert wall >= start * 1e9 + k * 1e9 / tick_hz + phase_ns - 2e6, k
+    meas = [r for r in got if r.suffix == "meas/main"]
+    assert [r.k for r in meas] == list(range(last + 1))  # the bus header carries the tick of each put
+    assert all(r.epoch_ns == round(start * 1e9) or abs(r.epoch_ns - start * 1e9) < 1e3 for r in meas)
+    health = [r.msg for r in got if r.suffix == "health/sensor-main"]
+    assert [h.seq for h in health] == [1, 2, 3]  # at k = 9, 19, 29
+    assert all(h.service == "sensor-main" and h.rate_hz > 0 for h in health)
+    assert health[-1].published == 30 + 2  # 30 measurements and the two healths before it
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert stats["steps"] == last + 1 and stats["service"] == "sensor-main"
+    assert stats["jitter_max_ms"] >= stats["jitter_p99_ms"] >= stats["jitter_p50_ms"]
+
+
+def test_waiting_service_stops_at_once_and_says_why() -> None:
+    port = free_port()
+    stop = StopFlag()
+    opts = LoopOptions(clock="realtime", tick_hz=10.0, last_tick=10)  # no start time: waits for the bus
+    result: list[int] = []
+    bus = BusOptions(run_id=f"w{port}", listen=(f"tcp/127.0.0.1:{port}",))
+    t = threading.Thread(target=lambda: result.append(run_service(Ticker(), bus, opts, stop=stop,
+                                                                  log=lambda _l: None)))
+    t.start()
+    time.sleep(0.5)
+    assert t.is_alive()  # still waiting for the run's start
+    stop.set(15)
+    t.join(timeout=5)
+    assert not t.is_alive() and result == [128 + 15]
+
+
+def test_epoch_is_taken_from_any_message(tmp_path: Path) -> None:
+    """A service that missed the start announcement learns the tick grid from its inputs' header."""
+
+    class Follower(Ticker):
+        service = "observer"
+        inputs = ("meas/main",)
+        outputs = ("est",)
+
+        def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+            self.steps.append((k, time.time_ns()))
+            return []
+
+    port = free_port()
+    run = f"ep{port}"
+    node = Follower()
+    epoch = time.time_ns() + 400_000_000
+    opts = LoopOptions(clock="realtime", tick_hz=50.0, last_tick=20)
+    result: list[int] = []
+    with open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",))) as hub:
+        t = threading.Thread(target=lambda: result.append(run_service(
+            node, BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)), opts, log=lambda _l: None)))
+        t.start()
+        w = Writer(hub, run, epoch_ns=epoch)
+        deadline = time.monotonic() + 10
+        while not w.publisher("meas/main").matching_status and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        w.publish("meas/main", Measurement(0.0, "sensor-main", 1, "main", (0.0, 0.0, 0.0)), 0.0, 0)
+        t.join(timeout=20)
+    assert result == [0]
+    assert [k for k, _ in node.steps] == list(range(21))
+    assert node.steps[0][1] >= epoch + default_phase_s("observer", 0.02) * 1e9 - 2e6

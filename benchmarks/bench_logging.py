@@ -10,13 +10,16 @@
 * ``read``: a synthetic recording of H hours at the default rates of a lockstep run (10 Hz tick: both
   ships' state, pose, measurement, command, the estimate, the clock tick and seven acks per tick,
   health at 1 Hz), written in the ``shipsync sim`` layout. Timed: ``shipsync info`` (summary only),
-  ``shipsync info --verify`` (every message read, CRCs checked) and ``shipsync replay --rate 0`` to a
-  subscriber process that counts. Speed = recorded span / wall time; target ≥ 500×.
+  ``shipsync info --verify`` (every message read, CRCs checked and decoded) and ``shipsync replay
+  --rate 0``, once to a subscriber process that counts every message (on a 2-core machine that
+  consumer shares the cores with the replay) and once with nobody subscribed. Speed = recorded span /
+  wall time of the whole command; target ≥ 500×.
 * ``replay_timing``: ``replay --rate 1`` and ``--rate 10`` of a recording whose messages are 2–15 ms
   apart, timed at a subscriber in this process: the error of every inter-message interval against the
   recorded one (target p99 ≤ 2 ms at rate 1) and the total time against recorded span / rate. The
   machine's load per core at the start is reported with it: timing on an overloaded machine says more
-  about the machine.
+  about the machine. When permitted, rate 1 is also measured with the replay and the subscriber under
+  SCHED_FIFO (``replay --rt-priority``), which takes the machine's load out of it.
 """
 
 from __future__ import annotations
@@ -79,23 +82,21 @@ with open_session(opts) as s:
 """
 
 _COUNTER = r"""
-import sys, time, threading
+import sys
 sys.path.insert(0, {root!r})
 import zenoh
 from shared.bus import BusOptions, open_session
 run_id, port, expect = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 opts = BusOptions(run_id=run_id, listen=(f"tcp/127.0.0.1:{{port}}",), connect=())
 n = 0
-done = threading.Event()
-def cb(_s):
-    global n
-    n += 1
-    if n >= expect:
-        done.set()
 with open_session(opts) as s:
-    sub = s.declare_subscriber(f"shipsync/{{run_id}}/**", zenoh.handlers.Callback(cb, indirect=False))
+    # a Rust-side FIFO drained by one Python loop: the cheapest way for Python to see every sample
+    sub = s.declare_subscriber(f"shipsync/{{run_id}}/**", zenoh.handlers.FifoChannel(100_000))
     print("ready", flush=True)
-    done.wait(float(sys.argv[4]))
+    recv = sub.handler.recv
+    while n < expect:
+        recv()
+        n += 1
     sub.undeclare()
 print(n, flush=True)
 """
@@ -191,11 +192,11 @@ def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
         res[name] = {"wall_s": round(dt, 3), "speed_x": round(span / dt)}
     port = _free_port()
     run_id = f"bench-replay-{os.getpid()}"
-    counter = subprocess.Popen([PY, "-c", _COUNTER.format(root=str(ROOT)), run_id, str(port), str(n), "600"],
+    counter = subprocess.Popen([PY, "-c", _COUNTER.format(root=str(ROOT)), run_id, str(port), str(n)],
                                cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         assert counter.stdout is not None
-        counter.stdout.readline()
+        counter.stdout.readline()  # subscribed
         t0 = time.perf_counter()
         rp = subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", "0", "--json", "--no-progress",
                              "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"],
@@ -209,6 +210,14 @@ def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
     stats = json.loads(rp.stdout)
     res["replay_rate0"] = {"wall_s": round(dt, 3), "speed_x": round(span / dt), "published": stats["messages"],
                            "received": got, "publish_loop_s": round(stats["wall_s"], 3)}
+    # the same with nobody listening: what reading and putting cost, without a consumer on the same cores
+    t0 = time.perf_counter()
+    rp = subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", "0", "--json", "--no-progress",
+                         "--wait", "0", "--run-id", run_id + "-alone", "--listen", f"tcp/127.0.0.1:{_free_port()}"],
+                        cwd=ROOT, check=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    dt = time.perf_counter() - t0
+    res["replay_rate0_no_subscriber"] = {"wall_s": round(dt, 3), "speed_x": round(span / dt),
+                                         "publish_loop_s": round(json.loads(rp.stdout)["wall_s"], 3)}
     return res
 
 
@@ -233,6 +242,17 @@ def _irregular_recording(path: Path, seconds: float) -> list[int]:
     return times
 
 
+def _can_rt() -> bool:
+    """Whether this process may use SCHED_FIFO (root, or CAP_SYS_NICE)."""
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, old[0], old[1])
+    except (PermissionError, OSError, AttributeError):
+        return False
+    return True
+
+
 def bench_replay_timing(tmp: Path, seconds: float) -> dict[str, Any]:
     """``replay --rate 1`` and ``--rate 10`` of an irregular recording, timed at a subscriber."""
     import zenoh
@@ -243,28 +263,39 @@ def bench_replay_timing(tmp: Path, seconds: float) -> dict[str, Any]:
     lts = _irregular_recording(path, seconds)
     out: dict[str, Any] = {"messages": len(lts), "recorded_s": round((lts[-1] - lts[0]) / 1e9, 3),
                            "target_p99_ms": 2.0, "load_per_core": round(os.getloadavg()[0] / (os.cpu_count() or 1), 2)}
-    for rate in (1.0, 10.0):
+    runs: list[tuple[str, float, list[str]]] = [("rate_1", 1.0, []), ("rate_10", 10.0, [])]
+    if _can_rt():
+        runs.append(("rate_1_sched_fifo", 1.0, ["--rt-priority", "10"]))
+    for name, rate, extra in runs:
+        rt = bool(extra)
         port = _free_port()
-        run_id = f"bench-timing-{os.getpid()}-{int(rate)}"
+        run_id = f"bench-timing-{os.getpid()}-{name.replace('_', '-')}"
         got: list[int] = []
 
         def on(_s: Any, got: list[int] = got) -> None:
             got.append(time.perf_counter_ns())  # one network thread calls this: no lock needed
 
-        with open_session(BusOptions(run_id=run_id, listen=(f"tcp/127.0.0.1:{port}",))) as s:
-            sub = s.declare_subscriber(f"shipsync/{run_id}/**", zenoh.handlers.Callback(on, indirect=False))
-            subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", str(rate), "--no-progress",
-                            "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, check=True,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            time.sleep(0.3)
-            sub.undeclare()
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        if rt:  # the subscriber too (its zenoh threads are made at session open and inherit this)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        try:
+            with open_session(BusOptions(run_id=run_id, listen=(f"tcp/127.0.0.1:{port}",))) as s:
+                sub = s.declare_subscriber(f"shipsync/{run_id}/**", zenoh.handlers.Callback(on, indirect=False))
+                subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", str(rate), "--no-progress",
+                                "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", *extra], cwd=ROOT,
+                               check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                time.sleep(0.3)
+                sub.undeclare()
+        finally:
+            if rt:
+                os.sched_setscheduler(0, old[0], old[1])
         got.sort()
         if len(got) != len(lts):
-            out[f"rate_{rate:g}"] = {"error": f"received {len(got)} of {len(lts)}"}
+            out[name] = {"error": f"received {len(got)} of {len(lts)}"}
             continue
         errs = sorted(abs((got[i] - got[i - 1]) - (lts[i] - lts[i - 1]) / rate) / 1e6 for i in range(1, len(got)))
         took = (got[-1] - got[0]) / 1e9
-        out[f"rate_{rate:g}"] = {
+        out[name] = {
             "interval_error_ms": {"p50": round(errs[len(errs) // 2], 3), "p99": round(errs[int(0.99 * len(errs))], 3),
                                   "max": round(errs[-1], 3)},
             "took_s": round(took, 3), "expected_s": round((lts[-1] - lts[0]) / 1e9 / rate, 3),

@@ -43,7 +43,8 @@ class Bench:
 
 BENCHES: tuple[Bench, ...] = (
     Bench("sim", "bench_sim", "In one process: `shipsync sim`", 600),
-    Bench("bus", "bench_bus", "The bus limit, lockstep and real time", 900),
+    # 60 s of real time at 100 Hz (the 10 minutes would take half the budget on its own)
+    Bench("bus", "bench_bus", "The bus limit, lockstep and real time", 900, ("--rt-seconds", "60")),
     Bench("dora", "bench_dora", "The peer: dora-rs, and start-up", 900),
     Bench("logging", "bench_logging", "Logging and replay", 600),
     Bench("view", "bench_view", "Viewing a recording", 600),
@@ -365,11 +366,77 @@ def render_logging(d: dict[str, Any]) -> Section:
     s.figures.append(Figure("logger throughput, loss", f"{f3(rate, 'msg/s')}, lost {f3(lost)}",
                             "≥ 100,000 msg/s, zero loss",
                             verdict(None if rate is None else rate >= 100_000 and lost == 0), "logging"))
-    for name in ("info", "replay_rate0"):
+    hours = f3(rd["recorded_s"] / 3600)
+    for name in ("info", "info_verify", "replay_rate0"):
         v = rd.get(name, {})
         x = num(v.get("speed_x"))
-        s.figures.append(Figure(f"`{name.replace('_rate0', ' --rate 0')}` on a 1-hour recording", f3(x, "×"),
+        label = {"info": "info", "info_verify": "info --verify", "replay_rate0": "replay --rate 0"}[name]
+        s.figures.append(Figure(f"`{label}` on a {hours}-hour recording", f3(x, "×"),
                                 "≥ 500×", verdict(None if x is None else x >= 500), "logging"))
+    return s
+
+
+def render_bus(d: dict[str, Any]) -> Section:
+    s = Section("The bus limit, lockstep and real time")
+    pairs = d["pairs"]
+    s.body += [f"Zenoh ping-pong between two processes and a `shipsync up --clock lockstep` run on `paper`, "
+               f"{len(pairs)} pairs interleaved; ratio per pair = lockstep tick p50 / round trip p50.", ""]
+    s.body += table(["pair", "round trip p50 ms", "round trip p99 ms", "tick p50 ms", "tick p99 ms", "tick / RTT"], [
+        [str(i), f3(p["rtt"]["p50_ms"]), f3(p["rtt"]["p99_ms"]), f3(p["lockstep"]["tick_p50_ms"]),
+         f3(p["lockstep"]["tick_p99_ms"]), f3(p["ratio_p50"], "×")] for i, p in enumerate(pairs, 1)] + [
+        ["**median**", f3(d["rtt_p50_ms"]), f3(d["rtt_p99_ms"]), f3(d["tick_p50_ms"]), f3(d["tick_p99_ms"]),
+         f"**{f3(d['tick_over_rtt'], '×')}**"]])
+    s.body += [f"Lockstep runs at {f3(d.get('ticks_per_s'))} ticks/s (median); its launches took "
+               f"{f3(d.get('startup_alive_s'), 's')} until every service was alive and "
+               f"{f3(d.get('startup_first_step_s'), 's')} to the first step seen by the launcher.", ""]
+    x = num(d.get("tick_over_rtt"))
+    s.figures.append(Figure("lockstep tick / Zenoh round trip (p50)",
+                            f"{f3(x, '×')} ({f3(d['tick_p50_ms'])} / {f3(d['rtt_p50_ms'])} ms)", "≤ 2×",
+                            verdict(None if x is None else x <= 2.0), "bus"))
+    for rt in d.get("realtime", {}).values():
+        hz = rt["hz"]
+        hzs = f"{hz:g}"
+        lat = rt["latency"]
+        s.body += [f"**Real time at {hzs} Hz** for {f3(rt['seconds'], 's')} (`{rt['command']}`): wake-up "
+                   f"lateness against the absolute deadlines per service; measurement → applied thrust on "
+                   f"plant-supply p50 / p99 / max {f3(lat['latency_p50_ms'])} / {f3(lat['latency_p99_ms'])} / "
+                   f"{f3(lat['latency_max_ms'])} ms ({f3(lat['latency_n'])} samples).", ""]
+        s.body += table(["service", "steps", "jitter p50 ms", "jitter p99 ms", "jitter max ms", "overruns"], [
+            [svc, f3(v["steps"]), f3(v["jitter_p50_ms"]), f3(v["jitter_p99_ms"]), f3(v["jitter_max_ms"]),
+             f3(v["overruns"])] for svc, v in rt["services"].items()])
+        j, lp, ov = num(rt["jitter_p99_ms_worst"]), num(lat["latency_p99_ms"]), rt["overruns_total"]
+        gated = hz == 100.0
+        s.figures.append(Figure(f"real time {hzs} Hz, period jitter p99 (worst service)", f3(j, "ms"),
+                                "≤ 0.5 ms" if gated else "(reported)",
+                                verdict(None if j is None else j <= 0.5) if gated else "info", "bus"))
+        s.figures.append(Figure(f"real time {hzs} Hz, measurement → thrust latency p99", f3(lp, "ms"),
+                                "≤ 2 ms" if gated else "(reported)",
+                                verdict(None if lp is None else lp <= 2.0) if gated else "info", "bus"))
+        s.figures.append(Figure(f"real time {hzs} Hz, overruns (all services)", f3(ov),
+                                "0" if gated else "(reported)", verdict(ov == 0) if gated else "info", "bus"))
+    return s
+
+
+def render_view(d: dict[str, Any]) -> Section:
+    s = Section("Viewing a recording")
+    rec, ip, rw = d["recording"], d.get("in_process", {}), d.get("row_wise_baseline", {})
+    hours = rec["recorded_s"] / 3600
+    s.body += [f"`{d['command']}`: a {f3(hours)}-hour recording ({f3(rec.get('messages'))} messages, "
+               f"{f3(rec.get('file_bytes'))} bytes; {f3(rec.get('shown_messages'))} of them shown), "
+               f"{len(d['wall_s'])} runs of the whole command:", ""]
+    s.body += table(["", "value"], [
+        ["wall, median", f3(d["wall_median_s"], "s")],
+        ["wall, runs", ", ".join(f3(x) for x in d["wall_s"])],
+        ["speed (recorded span / wall)", f3(d["speed_x"], "×")],
+        [".rrd written", f3(d.get("rrd_bytes"), "bytes")],
+        ["in process: reading + decoding", f3(ip.get("read_s"), "s")],
+        ["in process: mapping + `send_columns`", f3(ip.get("map_send_s"), "s")],
+        ["row by row (`rec.log`), for scale", f"{f3(rw.get('speed_x'), '×')} on the first "
+         f"{f3(rw.get('recorded_s'), 's')} ({f3(rw.get('us_per_row'), 'µs')} per row)"],
+    ])
+    x = num(d.get("speed_x"))
+    s.figures.append(Figure(f"`shipsync view` on a {f3(hours)}-hour recording", f3(x, "×"), "≥ 200×",
+                            verdict(None if x is None else x >= 200), "view"))
     return s
 
 
@@ -396,7 +463,7 @@ def render_generic(title: str, d: Any) -> Section:
 
 
 RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
-    "sim": render_sim, "dora": render_dora, "logging": render_logging,
+    "sim": render_sim, "bus": render_bus, "dora": render_dora, "logging": render_logging, "view": render_view,
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {

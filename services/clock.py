@@ -13,14 +13,16 @@ the run's end.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from typing import Any
 
 from shared.bus import add_bus_arguments, bus_options
 from shared.contract import SERVICES, STEPPED
 from shared.errors import UserError
 from shared.lockstep import Clock, ClockOptions, default_log
-from shared.runtime import CLOCKS, LockstepError, StopFlag, exit_with_parent, service_parser
+from shared.runtime import CLOCKS, LockstepError, StopFlag, exit_with_parent, percentile, service_parser
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -68,7 +70,10 @@ def main(args: argparse.Namespace) -> int:
         stop = StopFlag()
         clock = Clock(bus_options(args, service="clock"), opts, stop, default_log)
         lockstep = args.clock == "lockstep"
+        t0 = time.monotonic()
         code = clock.run_lockstep() if lockstep else clock.run_realtime(sc.duration_s, opts.max_speed)
+        if args.stats:
+            _write_stats(args.stats, clock.periods_ms, time.monotonic() - t0)
         return 128 + stop.signum if code == 0 and stop.signum is not None else code
     except UserError as exc:
         print(f"shipsync-clock: error: {exc}", file=sys.stderr)
@@ -76,6 +81,15 @@ def main(args: argparse.Namespace) -> int:
     except LockstepError as exc:
         print(f"shipsync-clock: error: {exc}", file=sys.stderr)
         return 1
+
+
+def _write_stats(path: str, periods_ms: list[float], wall_s: float) -> None:
+    p = sorted(periods_ms)
+    stats = {"service": "clock", "ticks": len(p), "wall_s": wall_s,
+             "tick_p50_ms": percentile(p, 50), "tick_p99_ms": percentile(p, 99),
+             "tick_max_ms": p[-1] if p else 0.0, "tick_mean_ms": sum(p) / len(p) if p else 0.0}
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(stats, f, indent=1)
 
 
 def cli(argv: list[str] | None = None) -> int:
@@ -100,6 +114,8 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--rejoin-timeout", type=_nonneg, default=0.0, metavar="S",
                         help="a stepped service that goes away may rejoin (a restart) within S s; the "
                              "clock waits and puts its tick again (default 0: its loss ends the run)")
+    parser.add_argument("--stats", default=None, metavar="FILE",
+                        help="write the tick period statistics to FILE as JSON at exit")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     if args.duration is not None and not args.duration > 0:

@@ -4,10 +4,11 @@ Subscribes: ``shipsync/{run_id}/**`` — every key of the run, payload bytes rec
 bus header's sequence number (audited per channel for gaps, duplicates and late arrivals).
 Publishes: ``health/logger`` (1 Hz), liveliness ``alive/logger``.
 
-The zenoh callback only stamps the wall-clock arrival time and queues the sample; one thread writes.
-The open chunk reaches the disk at least every ``--flush-ms`` (default 50 ms), so a killed logger
-loses at most that much. SIGINT/SIGTERM: stop subscribing, drain the queue, write the audit summary and
-the MCAP footer, exit 0.
+Samples wait in zenoh's own FIFO (100k deep; when it is full zenoh pushes back on the publishers
+rather than dropping); one thread takes them off, stamps the wall-clock time and writes. The open
+chunk reaches the disk at least every ``--flush-ms`` (default 50 ms), so a killed logger loses at most
+that much (``shipsync recover`` salvages the rest). SIGINT/SIGTERM: stop subscribing, drain the queue,
+write the audit summary and the MCAP footer, exit 0.
 """
 
 from __future__ import annotations

@@ -56,6 +56,16 @@ def _seconds(text: str) -> float:
     return v
 
 
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not a number") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 0")
+    return v
+
+
 def _regex(text: str) -> re.Pattern[str]:
     try:
         return re.compile(text)
@@ -68,8 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("path", type=Path, metavar="RUN.mcap", help="recording to replay")
     parser.add_argument("--rate", type=_rate, default=1.0, help="speed factor; 0 = as fast as possible (default 1)")
-    parser.add_argument("--start", type=_seconds, default=None, metavar="S", help="skip the first S seconds")
-    parser.add_argument("--end", type=_seconds, default=None, metavar="S", help="stop after S seconds of recording")
+    parser.add_argument("--start", type=_seconds, default=None, metavar="S",
+                        help="begin S seconds after the recording's first message (inclusive)")
+    parser.add_argument("--end", type=_seconds, default=None, metavar="S",
+                        help="end S seconds after the recording's first message (inclusive)")
     parser.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
     parser.add_argument("--topics", type=_regex, default=None, metavar="REGEX",
                         help="replay only key suffixes matching REGEX (re.search)")
@@ -80,10 +92,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     parser.add_argument("--no-keys", action="store_true", help="no keyboard control even on a terminal")
     parser.add_argument("--json", action="store_true", help="print the replay statistics as JSON on stdout")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="publish with SCHED_FIFO priority N: keeps --rate timing on a loaded machine "
+                             "(needs privileges; default off)")
     parser.add_argument("--rerun", default=None, metavar="SERVICES",
                         help="regression replay: feed the recorded inputs to fresh SERVICES "
                              "(comma-separated: observer, controller) in lockstep and compare their outputs")
-    parser.add_argument("--tolerance", type=_seconds, default=None, metavar="X",
+    parser.add_argument("--tolerance", type=_nonneg, default=None, metavar="X",
                         help="with --rerun: exit 1 when a field differs by more than X or a message is unmatched")
     add_bus_arguments(parser)
     parser.set_defaults(run_id=None)  # a fresh run id unless one is given
@@ -321,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
     from shared.contract import key
     from shared.runtime import tune_process
 
-    tune_process()  # 1 µs timer slack: sleeps end when asked
+    tune_process(args.rt_priority)  # 1 µs timer slack (sleeps end when asked); SCHED_FIFO if asked
     if args.run_id is None:
         args.run_id = mcaplog.fresh_run_id("replay")
     opts = bus_options(args, service="replay")

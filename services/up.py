@@ -307,7 +307,7 @@ def _plan(args: argparse.Namespace, sc: Any, out: Path, bus_args: list[str]) -> 
         listeners.append("viewer")
     if args.clock == "lockstep":
         clock = [*py, "services.clock", *common, *bus_args, "--wait-for", ",".join([LAUNCHER, *listeners]),
-                 "--alive-timeout", repr(args.alive_timeout)]
+                 "--alive-timeout", repr(args.alive_timeout), "--stats", str(stats / "clock.json")]
         if args.speed is not None:
             clock += ["--speed", repr(args.speed)]
         if args.restart == "on-failure":
@@ -376,7 +376,10 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     with stop_on_signals(stop), open_session(mine) as session:
         events: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        reader = Reader(session, run_id, ("state/main", "state/supply", "est"), events=events)
+        from shared.validate import validator_for  # what is not a real state or estimate is not measured
+
+        reader = Reader(session, run_id, ("state/main", "state/supply", "est"), events=events,
+                        validator=validator_for(sc))
         alive = AliveWatcher(session, run_id)
         token = declare_alive(session, run_id, LAUNCHER)
         launcher.say(f"run {run_id}: {sc.name}, {args.clock}, {sc.duration_s:g} s, "
@@ -389,6 +392,7 @@ def run(args: argparse.Namespace) -> int:
         states: dict[str, dict[int, ShipState]] = {"main": {}, "supply": {}}
         last_est: Estimate | None = None
         first_step_s: float | None = None
+        alive_s: float | None = None
         run_start = time.monotonic()
         try:
             missing = _wait_alive(launcher, alive, stop, args.alive_timeout)
@@ -406,7 +410,8 @@ def run(args: argparse.Namespace) -> int:
                 if stop.wait(defaults.settle_s):
                     raise KeyboardInterrupt
                 writer = Writer(session, run_id)
-                announce_start(writer, time.time_ns() + round(defaults.start_delay_s * 1e9), LAUNCHER)
+                # the launcher stands in for the clock here, so it signs as the clock
+                announce_start(writer, time.time_ns() + round(defaults.start_delay_s * 1e9), "clock")
                 writer.close()
             dt = sc.dt
             finished_at: float | None = None
@@ -467,7 +472,7 @@ def run(args: argparse.Namespace) -> int:
             token.undeclare()
             alive.close()
             reader.close()
-            bus = {"run_id": run_id, "clock": args.clock, "first_step_s": first_step_s,
+            bus = {"run_id": run_id, "clock": args.clock, "alive_s": alive_s, "first_step_s": first_step_s,
                    "services": _bus_stats(out, launcher.children),
                    "exit": {c.name: c.exit_code for c in launcher.children}}
             (out / "bus.json").write_text(json.dumps(bus, indent=1) + "\n", encoding="utf-8")

@@ -496,16 +496,18 @@ class FaultedRun:
     max_info_age_s: float                        # oldest the controller's information got
     wire: dict[str, int]                         # key -> messages that reached the bus (after the faults)
     final_separation_m: float = math.nan         # centre to centre at the end
+    series: dict[str, list[Any]] | None = None   # keep_series: MetricsAccumulator.series (t, eta_m, eta_s, e…)
 
 
 def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, health: bool = True,
-                restarts: Mapping[str, float] | None = None) -> FaultedRun:
+                restarts: Mapping[str, float] | None = None, keep_series: bool = False) -> FaultedRun:
     """Run ``sc`` in one process with lockstep's semantics and the fault layer on every service's put path,
     and validation on every service's inputs: encode → faults → validate/decode at each receiver → inbox,
     messages put at tick k applied at tick k+1, held messages released at the start of a tick.
 
-    This is what ``shipsync up --clock lockstep`` with the same faults computes, bit for bit (tests check
-    it), in a fraction of the time. ``health=False`` skips the health puts (only matters to faults on
+    ``faults`` come after the scenario's own ``[[faults]]``, as ``--fault`` does in a service. This is what
+    ``shipsync up --clock lockstep`` with the same faults computes, bit for bit (tests check it), in a
+    fraction of the time. ``health=False`` skips the health puts (only matters to faults on
     ``health/*`` or ``*``). ``restarts`` maps a service to the sim time at which it crashes and a fresh
     process takes its place (lockstep waits for it, so it steps that very tick, with nothing received)."""
     from shared.contract import HEALTH, Health, ModeKind
@@ -514,6 +516,7 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
     from shared.validate import validator_for
 
     sc = sc if seed is None else sc.with_overrides(seed=seed)
+    faults = (*scenario_faults(sc), *faults)  # as a service: the scenario's [[faults]] first
     nodes = build_nodes(sc)
     receivers: dict[str, list[str]] = {}
     for name, node in nodes.items():
@@ -538,7 +541,7 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
 
     layers = {name: FaultLayer(raw, faults, seed=sc.seed, service=name, emit=emit) for name in nodes}
     counters: dict[str, int] = {}
-    acc = MetricsAccumulator(sc)
+    acc = MetricsAccumulator(sc, keep_series=keep_series)
     ctl = nodes["controller"]
     modes: list[tuple[float, int, str]] = [(0.0, int(ModeKind.SYNCHRONIZED), "")]
     predicted = 0
@@ -598,4 +601,4 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
     alarms = {name: nodes[name].alarms for name in nodes if name.startswith("plant-")}  # type: ignore[attr-defined]
     sm, ss = states["main"].eta, states["supply"].eta
     return FaultedRun(metrics, modes, events, rejected, predicted, alarms, max_age, on_wire,
-                      math.hypot(ss[0] - sm[0], ss[1] - sm[1]))
+                      math.hypot(ss[0] - sm[0], ss[1] - sm[1]), acc.series if keep_series else None)

@@ -28,7 +28,9 @@ Messages
       stamp (``round(stamp · 1e9)``, read by :func:`peek_stamp`; 0 when the payload is malformed or
       the stamp is not a finite non-negative number).
 
-    Messages appear in the file in ``log_time`` order; replay and every reader use ``log_time``.
+    The logger writes in ``log_time`` order; the sim writes tick by tick, and a measurement carries
+    the stamp of the state it sampled (a tick earlier), so its file order is not quite time order.
+    Readers sort: replay, the viewer and every tool use ``log_time`` order.
 Chunks
     zstd-compressed (lz4 on request), with message indexes. A chunk is cut when it reaches
     ``chunk_bytes`` or when ``flush_interval_s`` (default 50 ms) has passed since the last cut, and
@@ -51,8 +53,14 @@ Metadata
 Attachments
     The scenario file (name = its file name, media type ``application/toml``, data = its text).
 
-Reading: :func:`open_recording` → :class:`Recording`; ``Recording.messages()`` yields
-:class:`LoggedMessage` ``(suffix, kind, data, log_time_ns, publish_time_ns)`` in log-time order.
+Reading: :func:`open_recording` → :class:`Recording` (a context manager; a file that is not MCAP, is
+truncated or corrupt raises :class:`McapLogError`, a ``UserError`` naming the file).
+``Recording.messages(suffixes=..., start_ns=..., end_ns=...)`` yields :class:`LoggedMessage`
+``(suffix, kind, data, log_time_ns, publish_time_ns)`` in log-time order, stable among equal times,
+chunk CRCs checked; ``ordered()`` is the same as raw ``(channel_id, sequence, data, log_time,
+publish_time)``. ``channels`` (:class:`ChannelInfo` by id, with counts), ``run`` (the ``shipsync``
+metadata), ``audit()``, ``scenario_text``, ``start_ns``/``end_ns``/``message_count`` come from the
+summary without reading messages. Writing: :class:`RunWriter`; salvaging: :func:`recover_file`.
 """
 
 from __future__ import annotations

@@ -354,7 +354,8 @@ class ServiceLoop:
         wall = (time.monotonic_ns() - self.stats.started_ns) / 1e9 if self.stats.started_ns else 0.0
         s.update(service=self.service, clock=self.opts.clock, wall_s=wall,
                  rate_hz=s["steps"] / wall if wall > 0 else 0.0, received=self.reader.received,
-                 rejected=self.reader.rejected, published=self.writer.published)
+                 rejected=self.reader.rejected, last_reject=self.reader.last_reject,
+                 published=self.writer.published)
         line = (f"{self.service}: {s['steps']} steps in {wall:.2f} s, overruns {s['overruns']}, "
                 f"rejected {s['rejected']}")
         if not self.lockstep:
@@ -555,7 +556,7 @@ def run_service(node: Node, bus: BusOptions, opts: LoopOptions, *, stop: StopFla
         raise UserError(f"clock {opts.clock!r}: expected one of {', '.join(CLOCKS)}")
     say = log or (lambda line: print(line, file=sys.stderr, flush=True))
     tune_process(opts.rt_priority)
-    stop = stop or StopFlag()
+    stop = stop if stop is not None else StopFlag()
     loop = ServiceLoop(node, bus, opts, stop, say, validator=validator, wrap_writer=wrap_writer)
     with open_session(bus) as session:
         loop.attach(session)

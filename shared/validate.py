@@ -34,7 +34,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from shared.contract import POSE_KIND, ContractError, ModeKind, decode, finite, kind_for_suffix
-from shared.vessel import wrap
 
 REASONS: tuple[str, ...] = (
     "oversize", "undecodable", "non-finite", "source", "range", "future", "stale", "duplicate",
@@ -58,6 +57,14 @@ class Limits:
     force: float = 1.0e12          # N, N·m
     age_s: float = 1.0e7           # Estimate.meas_age_s
     stamp_s: float = 1.0e9         # sim time (30 years)
+
+
+def wrap(a: float) -> float:
+    """Angle wrapped to (−π, π] (as shared.vessel.wrap, without importing numpy with it)."""
+    a = math.fmod(a + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
 
 
 def _within(v: tuple[float, float, float], lin: float, ang: float) -> bool:

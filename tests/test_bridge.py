@@ -114,6 +114,24 @@ def listeners(port: int) -> set[str]:
     return out
 
 
+def near(png: bytes, color: tuple[int, int, int], tol: int = 25) -> int:
+    """How many pixels of a PNG are within ``tol`` of ``color`` in every channel."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    px = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16).reshape(-1, 3)
+    return int((np.abs(px - np.array(color)) <= tol).all(axis=1).sum())
+
+
+def ships_drawn(png: bytes) -> bool:
+    """Both hulls on screen: pixels in the hull colours of both ships (none of the viewer's own UI is)."""
+    from viewer.mapping import COLORS
+
+    return near(png, COLORS["supply"]) > 200 and near(png, COLORS["main"]) > 200
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return sim_recording(tmp_path_factory.mktemp("sim"), duration=30.0)
@@ -140,9 +158,9 @@ def test_lockstep_run_with_viewer_save(tmp_path: Path) -> None:
     assert s.rows["/world/main/hull"] == counts["state/main"] == 101
     assert s.rows["/world/supply/trail"] == counts["state/supply"]
     assert s.rows["/world/supply/measured"] == counts["meas/supply"]
-    assert s.rows["/observer/velocity/y/estimated"] == counts["est"]
-    assert s.rows["/thrust/supply/yaw/commanded"] == counts["cmd/supply"]
-    assert s.rows["/errors/e/x"] == counts["state/main"]
+    assert s.rows["/observer/velocity/estimated"] == counts["est"]
+    assert s.rows["/thrust/supply/commanded"] == counts["cmd/supply"]
+    assert s.rows["/errors/e"] == counts["state/main"]
     assert s.rows["/events/mode"] >= 1
     for service in ("plant-main", "plant-supply", "sensor-main", "sensor-supply", "observer", "controller",
                     "helm", "clock"):
@@ -169,7 +187,7 @@ def test_bridge_fed_by_replay_stops_cleanly_on_sigterm(tmp_path: Path, procs: Pr
     s = rrd_summary(rrd)
     for suffix, path in (("state/main", "/world/main/hull"), ("state/supply", "/world/supply/hull"),
                          ("meas/main", "/world/main/measured"), ("est", "/world/main/estimate"),
-                         ("cmd/supply", "/thrust/supply/surge/saturated")):
+                         ("cmd/supply", "/thrust/supply/saturated")):
         assert s.rows[path] == counts[suffix], path
     assert s.rows["/bus/health/rate_hz/viewer"] >= 1  # its own health, heard back on the bus
 
@@ -216,26 +234,11 @@ def test_headless_chromium_shows_a_live_run(tmp_path: Path, procs: Procs, record
     # a live run: the recording republished at 2× real time for as long as the browser needs
     pub = procs.start(replay(recording, run_id, port, "--rate", "2", "--loop"), tmp_path / "replay.log")
     wait_for_line(tmp_path / "replay.log", "replay:", pub)
-    snap = snapshot(url, width=1600, height=1000, timeout=120, settle=6.0)
+    snap = snapshot(url, width=1600, height=1000, timeout=150, settle=3.0, until=ships_drawn)
     (tmp_path / "web.png").write_bytes(snap.png)
     assert snap.title == "Rerun Viewer"
     assert not snap.exceptions, snap.exceptions
-
-    # the ships are drawn: pixels in the hull colours of both ships
-    import io
-
-    import numpy as np
-    from PIL import Image
-
-    from viewer.mapping import COLORS
-
-    px = np.asarray(Image.open(io.BytesIO(snap.png)).convert("RGB"), dtype=np.int16).reshape(-1, 3)
-
-    def near(c: tuple[int, int, int]) -> int:
-        return int((np.abs(px - np.array(c)) <= 25).all(axis=1).sum())
-
-    assert near(COLORS["supply"]) > 200, "supply hull not drawn"
-    assert near(COLORS["main"]) > 200, "main hull not drawn"
+    assert ships_drawn(snap.png)
     assert stop(pub) < 10.0
     assert stop(bridge) < 10.0
 

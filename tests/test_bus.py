@@ -130,7 +130,7 @@ def test_bad_bus_arguments(tmp_path: Path) -> None:
         zenoh_config(bus_options(parse("--config", str(tmp_path / "missing.json5"))))
     bad = tmp_path / "bad.json5"
     bad.write_text("{ this is not json5")
-    with pytest.raises(BusError, match="bad.json5"):
+    with pytest.raises(BusError, match=r"bad\.json5"):
         zenoh_config(bus_options(parse("--config", str(bad))))
     with pytest.raises(BusError, match="password"):
         zenoh_config(BusOptions(user="observer"))

@@ -103,9 +103,11 @@ def test_scenario_faults_are_validated_at_load_with_file_and_key(tmp_path: Path)
     good = tmp_path / "good.toml"
     good.write_text('base = "%s"\nname = "g"\n\n[[faults]]\nkind = "drop"\nkey = "meas/*"\np = 0.2\n'
                     % (ROOT / "scenarios" / "faults.toml"))
-    sc = load_scenario(good)
+    sc = load_scenario(good).with_overrides(duration_s=5.0)
     (f,) = load_faults(sc.faults, file=sc.path)
     assert (f.kind, f.key, f.p) == ("drop", "meas/*", 0.2)
+    run = run_faulted(sc, [])  # the scenario's own faults act, as they do in the services
+    assert {e.kind for e in run.events} == {"drop"} and {e.key for e in run.events} == {"meas/main", "meas/supply"}
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "b"\nduration_s = 10\n\n[[faults]]\nkind = "drop"\nkey = "meas/*"\np = 2\n')
     with pytest.raises(ScenarioError) as err:
@@ -267,3 +269,24 @@ def test_faulted_loop_is_deterministic_and_faults_change_the_run() -> None:
     # what reached the bus: the sensors' puts less what was dropped
     drops = {k: sum(1 for e in a.events if e.kind == "drop" and e.key == k) for k in ("meas/main", "meas/supply")}
     assert all(a.wire[k] == sc.steps - drops[k] for k in drops)  # sensors put from tick 1
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(("args", "why"), [
+    (["--fault", "drop,key=meas/*,p=7"], "must be a probability"),
+    (["--fault", "smash"], "must be one of"),
+    (["--kill", "nobody@3"], "expected SERVICE@T"),
+    (["--kill", "observer@soon"], "T must be a number"),
+    (["--restart", "always"], "invalid choice"),
+])
+def test_bad_fault_arguments_are_one_line_errors(args: list[str], why: str) -> None:
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "scenarios/faults.toml", *args],
+                       cwd=ROOT, capture_output=True, text=True, timeout=50)
+    assert r.returncode == 2
+    assert why in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "services.observer", *args[:2]], cwd=ROOT, capture_output=True,
+                       text=True, timeout=50)
+    assert r.returncode == 2 and "Traceback" not in r.stderr

@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FAULTS = ROOT / "scenarios" / "faults.toml"
 PER_KEY = 10_000
 CATEGORIES = ("random", "truncated", "schema", "nonfinite", "huge", "oversize")
+_BLOB = random.Random(0).randbytes(MAX_PAYLOAD + 4096)  # oversize payloads are slices of it
 HUGE = (1e13, -1e15, 1e20, -1e150, 1.7e308)  # beyond every plausibility bound
 
 
@@ -77,7 +78,7 @@ def malformed(rng: random.Random, cat: str, kind: str, last_payload: bytes, fres
         name, i = rng.choice(_float_fields(fresh))
         bad = rng.choice((math.nan, math.inf, -math.inf) if cat == "nonfinite" else HUGE)
         return encode(_with(fresh, name, i, bad))
-    return last_payload + rng.randbytes(MAX_PAYLOAD + rng.randrange(1, 4096))
+    return last_payload + _BLOB[:MAX_PAYLOAD + rng.randrange(1, 4096)]
 
 
 def _fresh(msg: Any, dt: float) -> Any:
@@ -131,7 +132,6 @@ def _fuzzed_run(sc: Scenario, service: str) -> tuple[str, dict[str, tuple[int, d
     val = validator_for(sc)
     template = _templates(sc)
     rng = random.Random(f"{service}-{sc.seed}")
-    per_tick = math.ceil(PER_KEY / (sc.steps - 5))  # a key may carry nothing for the first ticks
     shared_inbox: dict[str, Any] = {}
     own: dict[str, Any] = {}
     last: dict[str, tuple[Any, bytes]] = {}
@@ -156,7 +156,7 @@ def _fuzzed_run(sc: Scenario, service: str) -> tuple[str, dict[str, tuple[int, d
                         own[suffix] = got
                 assert val.rejected == before, why
                 last[suffix] = (msg, payload)
-            n = min(per_tick, PER_KEY - sent[suffix])
+            n = math.ceil((PER_KEY - sent[suffix]) / (sc.steps + 1 - k))  # spread over the ticks left
             kind, fresh, delivered = kind_for_suffix(suffix), _fresh(last[suffix][0], sc.dt), last[suffix][1]
             for _ in range(n):
                 cat = CATEGORIES[sent[suffix] % len(CATEGORIES)]
@@ -226,7 +226,7 @@ def test_services_survive_a_fuzzer_on_the_bus(tmp_path: Path) -> None:
     out = tmp_path / "up"
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up", str(FAULTS), "--clock", "lockstep", "--duration", "40",
-         "--speed", "20", "--out", str(out), "--viewer", "none", "--run-id", run_id,
+         "--speed", "5", "--out", str(out), "--viewer", "none", "--run-id", run_id,
          "--listen", f"tcp/127.0.0.1:{port}"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, process_group=0)
     sent = dict.fromkeys(FUZZED_KEYS, 0)
@@ -250,11 +250,11 @@ def test_services_survive_a_fuzzer_on_the_bus(tmp_path: Path) -> None:
                     t = replace(t, ship=ship, source=src)
                 base[k] = (encode(t), _fresh(t, sc.dt))
             deadline = time.monotonic() + 120
-            # fuzz from tick 50 (5 s) to tick 300 (30 s): every service is up from before the first to
-            # after the last fuzz message (the run paced at 20× leaves half a second of margin)
-            while len(ticks) < 50 and time.monotonic() < deadline and proc.poll() is None:
+            # fuzz from tick 20 (2 s) to tick 350 (35 s): every service is up from before the first to
+            # after the last fuzz message (the run paced at 5× real time leaves a second of margin)
+            while len(ticks) < 20 and time.monotonic() < deadline and proc.poll() is None:
                 time.sleep(0.005)
-            while len(ticks) < 300 and time.monotonic() < deadline and proc.poll() is None:
+            while len(ticks) < 350 and time.monotonic() < deadline and proc.poll() is None:
                 for k in FUZZED_KEYS:
                     cat = CATEGORIES[sent[k] % len(CATEGORIES)]
                     bad = malformed(rng, cat, kind_for_suffix(k), *base[k], template)
@@ -273,6 +273,7 @@ def test_services_survive_a_fuzzer_on_the_bus(tmp_path: Path) -> None:
             proc.wait()
     assert proc.returncode == 0, text[-3000:]
     assert min(sent.values()) >= 200, sent
+    print(f"fuzz payloads put per key: {sent}")
     metrics = json.loads((out / "metrics.json").read_text())
     clean = run_faulted(sc, [])
     assert metrics["state_digest"] == clean.metrics["state_digest"], "the fuzz changed the trajectory"

@@ -146,7 +146,11 @@ def test_every_published_message_is_recorded_byte_identical_in_order(tmp_path: P
         assert int(st["unknown_keys"]) == 0
         audit = rec.audit()
         assert audit is not None
-        assert all(a["missing"] == 0 and a["duplicates"] == 0 for a in audit.values()), audit
+        est_seqs = [int(m["seq"]) for m in published if m["suffix"] == "est"]  # type: ignore[call-overload]
+        skipped = est_seqs[-1] - est_seqs[0] + 1 - len(est_seqs)
+        assert skipped == 30 and audit["est"]["missing"] == skipped and audit["est"]["gaps"] == skipped
+        assert all(a["missing"] == 0 and a["duplicates"] == 0 for s, a in audit.items() if s != "est"), audit
+        assert audit["faults"]["count"] == 3000 // 50  # the fault records are recorded like any key
 
 
 @pytest.mark.timeout(180)
@@ -313,10 +317,12 @@ def _publish_main() -> int:
             w.publish("state/main", st, t, k)
             w.publish("pose/main", c.pose_of(st), t, k)
             w.publish("meas/main", c.Measurement(t, "sensor-main", k, "main", (1.0, 2.0, 0.1), time.time_ns()), t, k)
-            w.publish("est", c.Estimate(t, "observer", k, v, v, v, v, v, v, v, v, v), t, k)
+            # est skips a seq every 100 ticks: what a lossy bus looks like to the logger's audit
+            w.publish("est", c.Estimate(t, "observer", k + k // 100, v, v, v, v, v, v, v, v, v), t, k)
             w.publish("cmd/supply", c.Command(t, "controller", k, "supply", v, v), t, k)
-            if k % 50 == 0:  # a corrupted payload, as the fault layer makes them
+            if k % 50 == 0:  # a corrupted payload, as the fault layer makes them, and its fault record
                 w.put_path("meas/supply", b"\x0a\xff\xff\xff\xff", k // 50, t, k)
+                w.publish("faults", c.FaultEvent(t, "faults", k // 50, "meas/supply", "corrupt", "5 bytes"), t, k)
             if a.hz > 0:
                 delay = t0 + k / a.hz - time.perf_counter()
                 if delay > 0:

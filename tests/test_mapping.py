@@ -93,8 +93,8 @@ def test_one_message_at_a_time_equals_all_at_once() -> None:
         for name in a[path][1]:
             assert np.allclose(a[path][1][name], b[path][1][name]), (path, name)
     # everything joinable was joined: one sync error row per tick, one observer error row per estimate
-    assert len(a["/errors/e/x"][0]) == 60
-    assert len(a["/observer/errors/eta_m/x"][0]) == 59
+    assert len(a["/errors/e"][0]) == 60
+    assert len(a["/observer/errors/eta_m"][0]) == 59
 
 
 def test_true_errors_and_observer_errors() -> None:
@@ -104,14 +104,14 @@ def test_true_errors_and_observer_errors() -> None:
     for suffix, msg in msgs:
         out += m.add(suffix, [msg])
     rows = _rows_by_path(out)
-    t, f = rows["/errors/e/x"]
-    assert f["scalars"] == pytest.approx(-20 * np.exp(-t))
-    _, f = rows["/errors/e/psi"]
-    assert f["scalars"] == pytest.approx(np.degrees(0.1 * np.exp(-t)))
-    t, f = rows["/observer/errors/eta_s/y"]
-    assert f["scalars"] == pytest.approx(-0.5)   # η_s − η̂_s
-    t, f = rows["/observer/errors/e/x"]
-    assert f["scalars"] == pytest.approx(-2 * np.exp(-t))   # e − ê = 0.1 e
+    t, f = rows["/errors/e"]  # x [m], y [m], ψ [deg]
+    assert f["scalars"][:, 0] == pytest.approx(-20 * np.exp(-t))
+    assert f["scalars"][:, 1] == pytest.approx(5 * np.exp(-t))
+    assert f["scalars"][:, 2] == pytest.approx(np.degrees(0.1 * np.exp(-t)))
+    t, f = rows["/observer/errors/eta_s"]
+    assert f["scalars"] == pytest.approx(np.full((len(t), 3), -0.5) * [1, 1, math.degrees(1)])  # η_s − η̂_s
+    t, f = rows["/observer/errors/e"]
+    assert f["scalars"][:, 0] == pytest.approx(-2 * np.exp(-t))   # e − ê = 0.1 e
     # the ghost hull is the main ship pose whose station (by the scenario's own offset) is η̂_m
     t, f = rows["/world/main/estimate"]
     est = [msg for suffix, msg in msgs if suffix == "est"]
@@ -131,14 +131,15 @@ def test_true_station_velocity_and_acceleration() -> None:
                               (0.0, 0.0, 0.0)))
     rows = _rows_by_path(m.add("state/main", msgs[:20]) + m.add("state/main", msgs[20:21])
                          + m.add("state/main", msgs[21:]))
-    t, f = rows["/observer/velocity/x/true"]
+    t, f = rows["/observer/velocity/true"]
     assert np.allclose(t, 0.05 + 0.1 * np.arange(49))
-    assert f["scalars"] == pytest.approx(1.0 + 0.1 * t)
-    assert rows["/observer/velocity/y/true"][1]["scalars"] == pytest.approx(-2.0)
-    assert rows["/observer/velocity/psi/true"][1]["scalars"] == pytest.approx(math.degrees(0.2))
-    t, f = rows["/observer/acceleration/x/true"]
+    assert f["scalars"][:, 0] == pytest.approx(1.0 + 0.1 * t)
+    assert f["scalars"][:, 1] == pytest.approx(-2.0)
+    assert f["scalars"][:, 2] == pytest.approx(math.degrees(0.2))
+    t, f = rows["/observer/acceleration/true"]
     assert len(t) == 48
-    assert f["scalars"] == pytest.approx(0.1)
+    assert f["scalars"][:, 0] == pytest.approx(0.1)
+    assert f["scalars"][:, 1:] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_sequence_gaps_become_drops() -> None:
@@ -170,8 +171,8 @@ def test_without_a_scenario_no_station_is_invented() -> None:
     for suffix, msg in _states(5):
         rows += m.add(suffix, [msg])
     paths = {r.path for r in rows}
-    assert "/world/main/hull" in paths and "/errors/e_measured/x" in paths
-    assert not any(p.startswith(("/world/station", "/errors/e/", "/observer/errors")) for p in paths)
+    assert "/world/main/hull" in paths and "/errors/e_measured" in paths
+    assert not any(p.startswith(("/world/station", "/observer/errors")) or p == "/errors/e" for p in paths)
     assert "/world/station" not in {s.path for s in m.statics()}
 
 
@@ -183,8 +184,11 @@ def test_unknown_keys_are_skipped() -> None:
 
 
 def test_statics_name_every_series() -> None:
-    paths = {s.path for s in statics()}
-    for ax in ("x", "y", "psi"):
-        assert f"/errors/e/{ax}" in paths
-        assert f"/observer/velocity/{ax}/true" in paths
-    assert {"/world/main/hull", "/world/supply/hull", "/world/station", "/events/mode"} <= paths
+    by_path = {s.path: s for s in statics()}
+    for path in ("/errors/e", "/errors/e_measured", "/observer/errors/eta_m", "/observer/velocity/true",
+                 "/observer/acceleration/estimated", "/thrust/supply/commanded", "/thrust/main/saturated"):
+        style = by_path[path]
+        assert style.archetype == "SeriesLines"
+        assert len(style.kwargs["names"]) == len(style.kwargs["colors"]) == 3, path
+    assert by_path["/errors/e"].kwargs["names"] == ["e x [m]", "e y [m]", "e ψ [deg]"]
+    assert {"/world/main/hull", "/world/supply/hull", "/world/station", "/events/mode"} <= set(by_path)

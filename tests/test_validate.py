@@ -62,7 +62,8 @@ def test_sources_and_ships_must_match_the_key() -> None:
     (meas(1, x=2e7), "eta"),
     (replace(meas(1), eta=(1.0, 2.0, 4.0)), "wrapped"),          # measured headings are in (−π, π]
     (replace(meas(1), stamp=0.1234), "grid"),
-    (replace(meas(1), stamp=-0.1), "grid"),
+    (replace(meas(1), stamp=-0.1), "stamp"),
+    (replace(meas(1), stamp=1.7e308), "stamp"),                  # beyond any run (and /dt would overflow)
     (replace(meas(1), seq=-4), "seq"),
 ])
 def test_out_of_range(msg: Measurement, what: str) -> None:

@@ -134,11 +134,11 @@ def test_view_saves_the_run_with_the_blueprint(recording: Path, tmp_path: Path) 
     assert s.rows["/world/main/hull"] == s.rows["/world/main/trail"] == counts["state/main"]
     assert s.rows["/world/supply/hull"] == counts["state/supply"]
     assert s.rows["/world/main/measured"] == counts["meas/main"]
-    assert s.rows["/observer/velocity/x/estimated"] == counts["est"]
-    assert s.rows["/thrust/supply/surge/saturated"] == counts["cmd/supply"]
+    assert s.rows["/observer/velocity/estimated"] == counts["est"]
+    assert s.rows["/thrust/supply/saturated"] == counts["cmd/supply"]
     # the scenario in the recording gives the station, the true errors and the ghost hull
     assert s.rows["/world/station"] == counts["state/main"]
-    assert s.rows["/errors/e/x"] == counts["state/main"]
+    assert s.rows["/errors/e"] == counts["state/main"]
     assert s.rows["/world/main/estimate"] == counts["est"]
     assert {"/world/main/hull", "/world/station", "/events/mode"} <= s.static
     # poses and (in lockstep) clock messages are not shown

@@ -70,7 +70,7 @@ def build_blueprint() -> Any:
         ts("Main thrust: commanded vs saturated", "/thrust/main"),
     )
     events = rrb.Vertical(
-        rrb.StateTimelineView(name="Mode", origin="/events/mode"),
+        rrb.StateTimelineView(name="Mode", origin="/events/mode", time_view=whole_run),
         rrb.TextLogView(name="Events: faults, mode changes", origin="/events/log"),
         row_shares=[1, 3],
     )

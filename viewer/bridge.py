@@ -12,7 +12,9 @@ display exists ($DISPLAY or $WAYLAND_DISPLAY), else save.
 Time: ``sim_time`` from the message stamps; ``wall_time`` is when the bridge received the data (sim
 data is never placed by wall clock). The zenoh callbacks only queue; one thread decodes, maps with
 :class:`viewer.mapping.Mapper` (the same mapping as ``shipsync view``) and sends each batch (at most
-``--batch-ms`` of arrivals) column-wise, which keeps up with a lockstep run far faster than real time.
+``--batch-ms`` of arrivals, default 250 ms) column-wise. Row by row (``log``) costs about 0.1 ms a row
+(``benchmarks/bench_view.py``), a lockstep run far faster than real time would outrun it; and every
+batch is one chunk per entity, so a browser showing the run is not drowned in tiny chunks.
 SIGINT/SIGTERM: stop subscribing, map what is queued, flush the .rrd, exit 0.
 """
 
@@ -39,7 +41,8 @@ from viewer.rr_out import MODES, Sink, ViewerError, default_mode, has_display
 
 SERVICE = "viewer"
 SUBSCRIBED: tuple[str, ...] = (
-    "state/main", "state/supply", "meas/main", "meas/supply", "est", "cmd/main", "cmd/supply", "mode", "faults",
+    "state/main", "state/supply", "meas/main", "meas/supply", "est", "cmd/main", "cmd/supply", "mode",
+    *(f"faults/{s}" for s in SERVICES),  # each service puts its injected faults on faults/{service}
     *(HEALTH.format(service=s) for s in SERVICES),
 )
 
@@ -52,7 +55,7 @@ class BridgeOptions:
     web_port: int = 9090
     grpc_port: int = 9876
     spawn_port: int = 9876
-    batch_ms: float = 100.0
+    batch_ms: float = 250.0
     health_hz: float = 1.0
 
 
@@ -177,7 +180,8 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
                 writer.close()
     finally:
         if rec is not None:
-            rec.flush()
+            # bounded: a web viewer that stopped reading must not keep the bridge from exiting
+            rec.flush(timeout_sec=10.0)
             rec.disconnect()
         sink.close()
     return 0
@@ -241,8 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--web-port", type=_port, default=9090, help="web mode: HTTP port (default 9090)")
     p.add_argument("--grpc-port", type=_port, default=9876, help="web mode: gRPC port (default 9876)")
     p.add_argument("--spawn-port", type=_port, default=9876, help="spawn mode: native viewer port (default 9876)")
-    p.add_argument("--batch-ms", type=float, default=100.0, metavar="MS",
-                   help="longest a message waits before it is sent to the viewer (default 100)")
+    p.add_argument("--batch-ms", type=float, default=250.0, metavar="MS",
+                   help="longest a message waits before it is sent to the viewer (default 250: every batch "
+                        "is one chunk per entity, and a web viewer pays per chunk)")
     add_bus_arguments(p)
     return p
 

@@ -13,12 +13,15 @@ Entity tree (every time on the ``sim_time`` timeline, from message stamps)::
     /world/{main,supply}/measured     Points2D: sensor measurements
     /world/station                    outline + Transform3D: the supply ship's station (offset target)
     /world/main/estimate              ghost outline + Transform3D: the main ship pose the observer implies
-    /errors/e/{x,y,psi}               true synchronization error η_s − station (needs the offset)
-    /errors/e_measured/{x,y,psi}      e as the observer measured it (Estimate.e)
+    /errors/e                         true synchronization error η_s − station (needs the offset)
+    /errors/e_measured                e as the observer measured it (Estimate.e)
     /errors/markers/{fault,mode}      markers in the error plot where faults / mode changes happen
-    /observer/errors/{e,eta_s,eta_m}/{x,y,psi}   ẽ = e − ê, η_s − η̂_s, station − η̂_m
-    /observer/{velocity,acceleration}/{x,y,psi}/{estimated,true}   η̂̇_m, η̂̈_m vs the true station's
-    /thrust/{ship}/{surge,sway,yaw}/{commanded,saturated}          kN, kN·m
+    /observer/errors/{e,eta_s,eta_m}  ẽ = e − ê, η_s − η̂_s, station − η̂_m
+    /observer/{velocity,acceleration}/{estimated,true}   η̂̇_m, η̂̈_m against the true station's
+    /thrust/{ship}/{commanded,saturated}                  body-frame thrust, kN and kN·m
+
+Every time series entity above holds three series, one row of three scalars per stamp: x [m], y [m],
+ψ [deg] (thrust: surge, sway [kN], yaw [kN·m]); :func:`statics` names and colours them.
     /events/mode                      StateChange; /events/log TextLog (mode changes, faults)
     /bus/health/{metric}/{service}    from Health; /bus/drops/{key}: sequence gaps seen downstream
 
@@ -34,7 +37,7 @@ consecutive state messages, placed at the middle of the interval they span (seco
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,12 +70,14 @@ _US = 1_000_000  # stamps are joined on whole microseconds, robust to float nois
 
 @dataclass(slots=True)
 class Rows:
-    """N rows of one entity: ``fields[name][i]`` is row i of archetype field ``name`` at ``t[i]``."""
+    """N rows of one entity: ``fields[name][i]`` is row i of archetype field ``name`` at ``t[i]``; with
+    ``width`` > 1 every row holds that many instances (``fields[name]`` has shape (N, width))."""
 
     path: str
     archetype: str
     t: np.ndarray
     fields: dict[str, Any]
+    width: int = 1
 
     def __len__(self) -> int:
         return len(self.t)
@@ -122,9 +127,10 @@ def _pose_rows(path: str, t: np.ndarray, eta: np.ndarray) -> Rows:
     return Rows(path, "Transform3D", t, {"translation": trans, "quaternion": _quat_z(eta[:, 2])})
 
 
-def _scalar_rows(prefix: str, t: np.ndarray, v: np.ndarray, names: Sequence[str] = AXES,
-                 suffix: str = "") -> list[Rows]:
-    return [Rows(f"{prefix}/{n}{suffix}", "Scalars", t, {"scalars": v[:, i]}) for i, n in enumerate(names)]
+def _scalar_rows(path: str, t: np.ndarray, v: np.ndarray) -> list[Rows]:
+    """One entity, three series (x, y, ψ or surge, sway, yaw): a row of three scalars per stamp. One
+    entity instead of three means a third of the chunks, which is what a live web viewer pays for."""
+    return [Rows(path, "Scalars", t, {"scalars": np.asarray(v, dtype=np.float64).reshape(-1, 3)}, width=3)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,9 +334,9 @@ class Mapper:
             out.append(_pose_rows("/world/station", t, st))
             tv, v, ta, a = self._diff.add(t, st)
             if len(tv):
-                out += _scalar_rows("/observer/velocity", tv, _deg_last(v), suffix="/true")
+                out += _scalar_rows("/observer/velocity/true", tv, _deg_last(v))
             if len(ta):
-                out += _scalar_rows("/observer/acceleration", ta, _deg_last(a), suffix="/true")
+                out += _scalar_rows("/observer/acceleration/true", ta, _deg_last(a))
             joined = self._truth.add("state/main", t, st)
         else:
             joined = self._truth.add("state/supply", t, eta)
@@ -355,9 +361,8 @@ class Mapper:
     def _est(self, suffix: str, msgs: Sequence[Any]) -> list[Rows]:
         t = _col(msgs, "stamp")
         out = _scalar_rows("/errors/e_measured", t, _deg_last(_vec(msgs, "e")))
-        out += _scalar_rows("/observer/velocity", t, _deg_last(_vec(msgs, "eta_m_dot_hat")), suffix="/estimated")
-        out += _scalar_rows("/observer/acceleration", t, _deg_last(_vec(msgs, "eta_m_ddot_hat")),
-                            suffix="/estimated")
+        out += _scalar_rows("/observer/velocity/estimated", t, _deg_last(_vec(msgs, "eta_m_dot_hat")))
+        out += _scalar_rows("/observer/acceleration/estimated", t, _deg_last(_vec(msgs, "eta_m_ddot_hat")))
         eta_s_hat = _vec(msgs, "eta_s_hat")
         if self.station is not None:
             eta_m_hat = _vec(msgs, "eta_m_hat")
@@ -385,8 +390,8 @@ class Mapper:
             self.ignored += len(msgs)
             return []
         t = _col(msgs, "stamp")
-        out = _scalar_rows(f"/thrust/{ship}", t, _vec(msgs, "tau_cmd") / 1e3, THRUST_AXES, "/commanded")
-        out += _scalar_rows(f"/thrust/{ship}", t, _vec(msgs, "tau") / 1e3, THRUST_AXES, "/saturated")
+        out = _scalar_rows(f"/thrust/{ship}/commanded", t, _vec(msgs, "tau_cmd") / 1e3)
+        out += _scalar_rows(f"/thrust/{ship}/saturated", t, _vec(msgs, "tau") / 1e3)
         return out
 
     def _mode_msgs(self, suffix: str, msgs: Sequence[Any]) -> list[Rows]:
@@ -441,10 +446,6 @@ def wanted(suffix: str) -> bool:
 # static data
 # --------------------------------------------------------------------------------------------
 
-def _series(path: str, color: Iterable[int], name: str, width: float = 1.5) -> Static:
-    return Static(path, "SeriesLines", {"colors": [tuple(color)], "names": [name], "widths": [width]})
-
-
 def _lighter(c: tuple[int, int, int], f: float = 0.55) -> tuple[int, int, int]:
     return (round(c[0] + (255 - c[0]) * f), round(c[1] + (255 - c[1]) * f), round(c[2] + (255 - c[2]) * f))
 
@@ -468,21 +469,27 @@ def statics() -> list[Static]:
     out.append(Static("/world/main/estimate", "LineStrips2D",
                       {"strips": [hull], "colors": [(*COLORS["estimate"], 140)], "radii": [0.5],
                        "labels": ["main (estimated)"], "draw_order": 25.0}))
-    units = {"x": "m", "y": "m", "psi": "deg"}
-    for ax in AXES:
-        c = AXIS_COLORS[ax]
-        out.append(_series(f"/errors/e/{ax}", c, f"e {ax} [{units[ax]}]", 2.0))
-        out.append(_series(f"/errors/e_measured/{ax}", _lighter(c), f"e measured {ax} [{units[ax]}]", 1.0))
-        for name, label, f in (("e", "ẽ", 0.0), ("eta_s", "η̃_s", 0.35), ("eta_m", "η̃_m", 0.6)):
-            out.append(_series(f"/observer/errors/{name}/{ax}", _lighter(c, f), f"{label} {ax} [{units[ax]}]"))
-        for q, u in (("velocity", "/s"), ("acceleration", "/s²")):
-            out.append(_series(f"/observer/{q}/{ax}/true", c, f"true {ax} [{units[ax]}{u}]", 2.0))
-            out.append(_series(f"/observer/{q}/{ax}/estimated", _lighter(c), f"estimated {ax} [{units[ax]}{u}]"))
+    units = {"x": "m", "y": "m", "ψ": "deg"}
+    axis_c = [AXIS_COLORS[a] for a in AXES]
+    labels = ("x", "y", "ψ")
+
+    def three(path: str, names: Sequence[str], lighten: float = 0.0, width: float = 1.5) -> Static:
+        return Static(path, "SeriesLines", {"colors": [_lighter(c, lighten) for c in axis_c],
+                                            "names": list(names), "widths": [width] * 3})
+
+    out.append(three("/errors/e", [f"e {a} [{units[a]}]" for a in labels], 0.0, 2.0))
+    out.append(three("/errors/e_measured", [f"e measured {a} [{units[a]}]" for a in labels], 0.55, 1.0))
+    for name, label, f in (("e", "ẽ", 0.0), ("eta_s", "η̃_s", 0.35), ("eta_m", "η̃_m", 0.6)):
+        out.append(three(f"/observer/errors/{name}", [f"{label} {a} [{units[a]}]" for a in labels], f))
+    for q, u in (("velocity", "/s"), ("acceleration", "/s²")):
+        out.append(three(f"/observer/{q}/true", [f"true {a} [{units[a]}{u}]" for a in labels], 0.0, 2.0))
+        out.append(three(f"/observer/{q}/estimated", [f"estimated {a} [{units[a]}{u}]" for a in labels], 0.55))
+    thrust_units = ("kN", "kN", "kN·m")
     for ship in SHIPS:
-        for ax, tc in zip(THRUST_AXES, AXIS_COLORS.values(), strict=True):
-            u = "kN·m" if ax == "yaw" else "kN"
-            out.append(_series(f"/thrust/{ship}/{ax}/commanded", _lighter(tc), f"{ax} commanded [{u}]"))
-            out.append(_series(f"/thrust/{ship}/{ax}/saturated", tc, f"{ax} saturated [{u}]", 2.0))
+        out.append(three(f"/thrust/{ship}/commanded",
+                         [f"{a} commanded [{u}]" for a, u in zip(THRUST_AXES, thrust_units, strict=True)], 0.55))
+        out.append(three(f"/thrust/{ship}/saturated",
+                         [f"{a} saturated [{u}]" for a, u in zip(THRUST_AXES, thrust_units, strict=True)], 0.0, 2.0))
     out.append(Static("/errors/markers/fault", "SeriesPoints",
                       {"colors": [(230, 60, 60)], "markers": ["cross"], "marker_sizes": [6.0], "names": ["fault"]}))
     out.append(Static("/errors/markers/mode", "SeriesPoints",

@@ -1,9 +1,9 @@
 """Writing :mod:`viewer.mapping` output to Rerun, and the viewer sinks (spawn, web, save).
 
 :func:`send_rows` writes :class:`~viewer.mapping.Rows` column-wise (``send_columns``): a whole
-recording at once in ``shipsync view``, one batch of arrivals at a time in the live bridge. (Row-wise
-``log`` costs about 125 µs a row here, too slow to keep up with a lockstep run.) rerun is imported inside
-the functions so that importing :mod:`viewer` stays cheap.
+recording at once in ``shipsync view``, one batch of arrivals at a time in the live bridge (row-wise
+``log`` costs about 0.1 ms a row here). rerun is imported inside the functions so that importing
+:mod:`viewer` stays cheap.
 """
 
 from __future__ import annotations
@@ -75,7 +75,12 @@ def send_rows(rec: Any, rows: Iterable[Rows], *,
         indexes = [rr.TimeColumn(TIMELINE, duration=t)]
         if wall_of is not None:
             indexes.append(rr.TimeColumn(WALL_TIMELINE, timestamp=wall_of(t).astype("datetime64[ns]")))
-        rec.send_columns(r.path, indexes=indexes, columns=getattr(rr, r.archetype).columns(**r.fields))
+        if r.width == 1:
+            columns = getattr(rr, r.archetype).columns(**r.fields)
+        else:  # rows of several instances: flat values, cut into rows of r.width
+            flat = {k: np.asarray(v).reshape(len(t) * r.width, *np.shape(v)[2:]) for k, v in r.fields.items()}
+            columns = getattr(rr, r.archetype).columns(**flat).partition(np.full(len(t), r.width))
+        rec.send_columns(r.path, indexes=indexes, columns=columns)
         n += len(r)
     return n
 
@@ -150,14 +155,15 @@ def _wait_port(port: int, proc: subprocess.Popen[bytes], timeout: float) -> None
 
 def serve_web(web_port: int, grpc_port: int, *, memory_limit: str = "25%", timeout: float = 15.0) -> Sink:
     """Start ``rerun --serve-web`` bound to 127.0.0.1 (the SDK's in-process server binds every
-    interface), wait until it listens, and return its sink."""
+    interface), wait until it listens, and return its sink. ``--newest-first``: a browser that joins a
+    long run late shows where the ships are now first, and fills in the history after."""
     from urllib.parse import quote
 
     exe = rerun_binary()
     if exe is None:
         raise ViewerError("no rerun executable next to the interpreter or on PATH (pip install rerun-sdk)")
     cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-           "--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit]
+           "--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit, "--newest-first"]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     sink = Sink("web", grpc_url=f"rerun+http://127.0.0.1:{grpc_port}/proxy", server=proc)

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -116,8 +117,10 @@ def _drawn(png: bytes) -> float:
 
 
 def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float = 60.0, settle: float = 3.0,
-             min_drawn: float = 0.02, chromium: str | None = None) -> Snapshot:
-    """Load ``url``, wait until it has drawn at least ``min_drawn`` of its pixels and ``settle`` s more."""
+             min_drawn: float = 0.02, until: Callable[[bytes], bool] | None = None,
+             chromium: str | None = None) -> Snapshot:
+    """Load ``url``, wait until it has drawn at least ``min_drawn`` of its pixels (and, with ``until``,
+    until ``until(png)`` holds), then ``settle`` s more."""
     exe = chromium or find_chromium()
     if exe is None:
         raise SnapshotError("no chromium on PATH (Debian: apt-get install chromium)")
@@ -162,14 +165,15 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
             while time.monotonic() < deadline:
                 pipe.drain(1.0)
                 png = shot()
-                if _drawn(png) >= min_drawn:
+                if _drawn(png) >= min_drawn and (until is None or until(png)):
                     pipe.drain(settle)
                     png = shot()
                     break
             else:
-                raise SnapshotError(f"page drew less than {min_drawn:.0%} of its pixels in {timeout:.0f} s: {url}")
-            title = pipe.call("Runtime.evaluate", {"expression": "document.title", "returnByValue": True},
-                              session=sid)["result"].get("value", "")
+                what = f"less than {min_drawn:.0%} of its pixels" if _drawn(png) < min_drawn else "what was asked"
+                raise SnapshotError(f"page drew {what} in {timeout:.0f} s: {url}")
+            # from the browser, not the page: a busy render loop must not block reading the title
+            title = pipe.call("Target.getTargetInfo", {"targetId": page})["targetInfo"].get("title", "")
             snap = Snapshot(png=png, title=title, seconds=time.monotonic() - t0)
             for ev in pipe.events:
                 if ev.get("method") == "Runtime.consoleAPICalled":

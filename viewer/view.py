@@ -90,8 +90,10 @@ def load(path: Path, rec: Any, *, scenario: Path | None = None) -> dict[str, Any
                 continue
             by_key[m.suffix].append(msg)
             kinds[m.suffix] = m.kind
-        stats["duration_s"] = (recording.end_ns - recording.start_ns) / 1e9
         stats["run_id"] = recording.run_id
+    # the run's own (sim) time span; a live logger's log times are wall clock
+    stamps = [m.stamp for msgs in by_key.values() for m in (msgs[0], msgs[-1])]
+    stats["duration_s"] = max(stamps) - min(stamps) if stamps else 0.0
     t_read = time.perf_counter()
     mapper = Mapper(station)
     rr_out.log_statics(rec, mapper.statics())
@@ -136,15 +138,17 @@ def run(args: argparse.Namespace) -> int:
     if mode == "save":
         print(f"wrote {out}; open it with: rerun {out}")
     elif mode == "web":
+        from shared.runtime import StopFlag, stop_on_signals
+
         print(f"web viewer: {sink.url}  (Ctrl-C to stop)", flush=True)
+        stop = StopFlag()
         try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+            with stop_on_signals(stop):
+                while not stop.wait(1.0):
+                    pass
         finally:
-            sink.close()
             rec.disconnect()
+            sink.close()
     return 0
 
 

@@ -1,0 +1,202 @@
+"""The bus limit: Zenoh ping-pong against the lockstep tick, and the real-time loop at 100 and 500 Hz.
+
+* ``rtt``: two processes, a raw Zenoh put and a callback echo (the floor any protocol on this bus
+  pays), configured like the services (peer, loopback, BLOCK + express). Round trips after a warm-up.
+* ``lockstep``: ``shipsync up --clock lockstep`` on ``paper`` (7 stepped services + clock); the clock's
+  tick period (tick put → last acknowledgement). Pairs (ping-pong, lockstep run) are interleaved and each
+  pair gives a ratio tick / round trip; the medians are reported.
+* ``realtime``: ``shipsync up --clock realtime`` on ``paper`` at 100 and 500 Hz (a scenario laid over
+  ``paper`` with the rates changed): per service the wake-up lateness (period jitter) p50/p99/max and
+  overruns; on ``plant-supply`` the measurement → applied thrust latency. Also the launcher's start-up:
+  all services alive, and the first step seen.
+
+``python -m benchmarks.bench_bus [--quick] [--pairs N] [--rt-seconds S] [--rt-priority N]`` prints one
+JSON object. The same file is the echo process (``--pong``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from benchmarks import ROOT, emit, free_port, log, median, percentile
+
+PY = sys.executable
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+# --------------------------------------------------------------------------------------------
+# ping-pong
+# --------------------------------------------------------------------------------------------
+
+def _keys(run: str) -> tuple[str, str]:
+    return f"shipsync/{run}/bench/ping", f"shipsync/{run}/bench/pong"
+
+
+def pong(hub: str, run: str) -> int:
+    """Echo every ping back until a payload ``b"stop"``."""
+    import zenoh
+
+    from shared.bus import BusOptions, zenoh_config
+
+    ping_key, pong_key = _keys(run)
+    done = threading.Event()
+    with zenoh.open(zenoh_config(BusOptions(run_id=run, connect=(hub,)))) as s:
+        pub = s.declare_publisher(pong_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+
+        def on(sample: Any) -> None:
+            data = sample.payload.to_bytes()
+            if data == b"stop":
+                done.set()
+            pub.put(data)
+
+        s.declare_subscriber(ping_key, zenoh.handlers.Callback(on, indirect=False))
+        s.liveliness().declare_token(f"shipsync/{run}/alive/pong")
+        done.wait(120)
+        time.sleep(0.1)
+    return 0
+
+
+def ping_pong(rounds: int, warmup: int = 200) -> dict[str, Any]:
+    import zenoh
+
+    from shared.bus import AliveWatcher, BusOptions, zenoh_config
+
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    run = f"pp{port}"
+    ping_key, pong_key = _keys(run)
+    proc = subprocess.Popen([PY, "-m", "benchmarks.bench_bus", "--pong", "--hub", hub, "--run-id", run],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    rtts: list[float] = []
+    try:
+        with zenoh.open(zenoh_config(BusOptions(run_id=run, listen=(hub,)))) as s:
+            got = threading.Event()
+            s.declare_subscriber(pong_key, zenoh.handlers.Callback(lambda _s: got.set(), indirect=False))
+            pub = s.declare_publisher(ping_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            watcher = AliveWatcher(s, run)
+            if watcher.wait_for(["pong"], 30.0):
+                raise RuntimeError("the echo process did not come up")
+            time.sleep(0.3)  # routes settle (see shared.lockstep)
+            payload = b"x" * 64
+            for i in range(warmup + rounds):
+                got.clear()
+                t0 = time.perf_counter_ns()
+                pub.put(payload)
+                if not got.wait(2.0):
+                    raise RuntimeError(f"round trip {i} lost")
+                if i >= warmup:
+                    rtts.append((time.perf_counter_ns() - t0) / 1e6)
+            pub.put(b"stop")
+            watcher.close()
+    finally:
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return {"rounds": len(rtts), "p50_ms": percentile(rtts, 50), "p99_ms": percentile(rtts, 99),
+            "mean_ms": sum(rtts) / len(rtts)}
+
+
+# --------------------------------------------------------------------------------------------
+# shipsync up
+# --------------------------------------------------------------------------------------------
+
+def run_up(scenario: Path, clock: str, duration: float, out: Path, extra: list[str] = ()) -> dict[str, Any]:  # type: ignore[assignment]
+    cmd = [PY, "-m", "services.cli", "up", str(scenario), "--clock", clock, "--duration", repr(duration),
+           "--out", str(out), "--no-logger", "--viewer", "none", *extra]
+    p = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                       timeout=duration * 3 + 120)
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[2:])} exited {p.returncode}: {p.stderr[-1500:]}")
+    bus = json.loads((out / "bus.json").read_text(encoding="utf-8"))
+    bus["command"] = " ".join(["shipsync", *cmd[4:]])
+    return bus
+
+
+def lockstep_once(duration: float, tmp: Path, i: int) -> dict[str, Any]:
+    bus = run_up(PAPER, "lockstep", duration, tmp / f"ls{i}")
+    c = bus["services"]["clock"]
+    return {"ticks": c["ticks"], "tick_p50_ms": c["tick_p50_ms"], "tick_p99_ms": c["tick_p99_ms"],
+            "tick_mean_ms": c["tick_mean_ms"], "ticks_per_s": c["ticks"] / c["wall_s"],
+            "alive_s": bus.get("alive_s"), "first_step_s": bus.get("first_step_s"), "command": bus["command"]}
+
+
+def rated_scenario(tmp: Path, hz: float) -> Path:
+    p = tmp / f"paper-{hz:g}hz.toml"
+    p.write_text(f'base = "{PAPER}"\nname = "paper-{hz:g}hz"\n\n[rates]\ntick_hz = {hz!r}\nsensor_hz = {hz!r}\n',
+                 encoding="utf-8")
+    return p
+
+
+def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int) -> dict[str, Any]:
+    extra = ["--rt-priority", str(rt_priority)] if rt_priority else []
+    bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}", extra)
+    services = bus["services"]
+    per = {s: {k: v[k] for k in ("steps", "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "overruns",
+                                 "input_wait_p50_ms", "input_wait_p99_ms")}
+           for s, v in services.items() if "jitter_p99_ms" in v}
+    plant = services["plant-supply"]
+    return {
+        "hz": hz, "seconds": seconds, "services": per,
+        "jitter_p99_ms_worst": max(v["jitter_p99_ms"] for v in per.values()),
+        "jitter_p50_ms_median": median([v["jitter_p50_ms"] for v in per.values()]),
+        "jitter_max_ms_worst": max(v["jitter_max_ms"] for v in per.values()),
+        "overruns_total": sum(v["overruns"] for v in per.values()),
+        "latency": {k: plant[k] for k in ("latency_n", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")},
+        "rt_priority": rt_priority, "command": bus["command"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a smoke run of a minute or so")
+    ap.add_argument("--pairs", type=int, default=5, help="interleaved (ping-pong, lockstep) pairs (default 5)")
+    ap.add_argument("--rounds", type=int, default=2000, help="round trips per ping-pong (default 2000)")
+    ap.add_argument("--lockstep-duration", type=float, default=120.0, help="sim seconds per lockstep run")
+    ap.add_argument("--rt-seconds", type=float, default=600.0, help="real time at 100 Hz, seconds (default 600)")
+    ap.add_argument("--rt500-seconds", type=float, default=60.0, help="real time at 500 Hz, seconds (default 60)")
+    ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority for the services (default off)")
+    ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--hub", help=argparse.SUPPRESS)
+    ap.add_argument("--run-id", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.pong:
+        return pong(a.hub, a.run_id)
+    if a.quick:
+        a.pairs, a.rounds, a.lockstep_duration, a.rt_seconds, a.rt500_seconds = 1, 500, 30.0, 10.0, 5.0
+    result: dict[str, Any] = {"pairs": []}
+    with tempfile.TemporaryDirectory(prefix="bench-bus-") as d:
+        tmp = Path(d)
+        for i in range(a.pairs):
+            log(f"bench_bus: pair {i + 1}/{a.pairs}: ping-pong, then lockstep {a.lockstep_duration:g} s")
+            rtt = ping_pong(a.rounds)
+            ls = lockstep_once(a.lockstep_duration, tmp, i)
+            result["pairs"].append({"rtt": rtt, "lockstep": ls, "ratio_p50": ls["tick_p50_ms"] / rtt["p50_ms"]})
+        pairs = result["pairs"]
+        result["rtt_p50_ms"] = median([p["rtt"]["p50_ms"] for p in pairs])
+        result["rtt_p99_ms"] = median([p["rtt"]["p99_ms"] for p in pairs])
+        result["tick_p50_ms"] = median([p["lockstep"]["tick_p50_ms"] for p in pairs])
+        result["tick_p99_ms"] = median([p["lockstep"]["tick_p99_ms"] for p in pairs])
+        result["ticks_per_s"] = median([p["lockstep"]["ticks_per_s"] for p in pairs])
+        result["tick_over_rtt"] = median([p["ratio_p50"] for p in pairs])
+        result["startup_alive_s"] = median([p["lockstep"]["alive_s"] for p in pairs])
+        result["startup_first_step_s"] = median([p["lockstep"]["first_step_s"] for p in pairs])
+        result["realtime"] = {}
+        for hz, secs in ((100.0, a.rt_seconds), (500.0, a.rt500_seconds)):
+            log(f"bench_bus: real time at {hz:g} Hz for {secs:g} s")
+            result["realtime"][f"{hz:g}hz"] = realtime_once(hz, secs, tmp, a.rt_priority)
+    emit(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,131 @@
+"""The fault-injection suite over real processes: ``shipsync up --clock lockstep`` with faults on every
+link, bursts, sensor outages, duplicates and reorders, corrupt bytes, and a crash and restart of the
+observer and of the controller (the cases of benchmarks/fault_table.py, the rows of docs/FAULTS.md).
+
+Per case: no service dies (a crashed one is restarted); the run is exactly the one-process faulted run
+(same state digest: lockstep delays are sim time); the synchronization error stays within the fault-free
+run's plus the case's allowance; the ships never come closer than the safety separation; breakaway is
+ordered when, and only when, the case must cause it; the MCAP holds every message the logger received,
+every message put on the bus, and every injected fault. Envelopes: docs/FAULTS.md, "Envelopes".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from benchmarks.fault_table import CASES, SAFETY_SEPARATION_M, Case, Row, measure, row_from_real, run_real, scenario
+from shared.contract import ModeKind
+
+SUITE = [c for c in CASES if c.suite]
+DATA_KEYS = ("state/", "pose/", "meas/", "est", "cmd/", "mode", "faults/")
+
+
+@pytest.fixture(scope="module")
+def baseline() -> Row:
+    return measure(next(c for c in CASES if not c.faults and not c.kills))
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("case", SUITE, ids=[c.name for c in SUITE])
+def test_fault_case_over_real_processes(case: Case, baseline: Row, tmp_path: Path) -> None:
+    sc = scenario()
+    out = tmp_path / "run"
+    code, text = run_real(case, out, timeout_s=200.0)
+    assert code == 0, text[-3000:]
+    for k in case.kills:
+        assert f"{k.split('@')[0]} died (killed by SIGKILL); restarting it" in text
+        assert "rejoined" in text
+    ref = measure(case, sc)
+    real = row_from_real(case, sc, out)
+    # deterministic: the processes computed exactly the one-process faulted run
+    assert real.digest == ref.digest
+    assert real.faults == ref.faults  # every injected fault is in the MCAP
+    assert sum(real.faults.values()) > 0 or not case.faults
+    # envelopes
+    envelope = baseline.max_error_m + case.allowance_m
+    assert real.max_error_m <= envelope, f"max sync error {real.max_error_m:.2f} m > {envelope:.2f} m"
+    assert real.min_separation_m >= SAFETY_SEPARATION_M
+    brk = real.breakaway_s
+    if case.must_breakaway:
+        assert brk is not None, "no breakaway"
+        outage = next(f for f in case.faults if f.startswith("outage"))
+        start = float(outage.split("start_s=")[1].split(",")[0])
+        after = sc.tables["watchdog"]["breakaway_after_s"]
+        # the last fix before the outage was taken a tick before it; the watchdog counts its age
+        assert brk == pytest.approx(start + after - sc.dt, abs=2 * sc.dt)
+        assert real.final_separation_m > 50.0 + 3.0  # opening, not closing
+    else:
+        assert brk is None, f"breakaway at {brk} s"
+        assert real.modes[-1][1] == ModeKind.SYNCHRONIZED  # recovered once the faults stopped
+    # the recording: every message the logger received, and every message that reached the bus
+    rec = real.extra["mcap"]
+    assert rec["messages"] == rec["received"]
+    wire = ref.extra["wire"]
+    for key, n in wire.items():
+        if key.startswith(DATA_KEYS):
+            assert rec["counts"].get(key, 0) == n, key
+    assert set(rec["counts"]) >= {k for k in wire if k.startswith(DATA_KEYS)}
+
+
+
+@pytest.mark.timeout(120)
+def test_real_time_crash_and_restart_of_the_observer(tmp_path: Path) -> None:
+    """Real time: the observer crashes at 3 s; the launcher restarts it; it joins the run in progress at
+    the current tick, re-acquires from its first second of fixes (no a priori knowledge), and the run
+    goes on: the controller degrades while it has no fresh estimate and recovers; the logger records
+    straight through."""
+    import subprocess
+    import sys
+
+    from benchmarks.fault_table import ROOT, SCENARIO, errors, read_run
+    from shared.faults import run_faulted
+    from shared.scenario import load_scenario
+
+    out = tmp_path / "rt"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", str(SCENARIO), "--duration", "10",
+                        "--viewer", "none", "--out", str(out), "--kill", "observer@3", "--restart", "on-failure"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=100)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert "observer died (killed by SIGKILL); restarting it" in r.stderr
+    sc = load_scenario(SCENARIO).with_overrides(duration_s=10.0)
+    rec = read_run(out / "run.mcap", sc.dt)
+    assert rec["messages"] == rec["received"]
+    modes = [m for _, m, _ in rec["modes"]]
+    assert ModeKind.DEGRADED in modes and modes[-1] == ModeKind.SYNCHRONIZED and ModeKind.BREAKAWAY not in modes
+    # the plants never stopped: a state for every tick
+    assert all(len(rec["states"][s]) == sc.steps + 1 for s in ("main", "supply"))
+    ks = sorted(rec["states"]["main"])
+    t = [k * sc.dt for k in ks]
+    mx, _, sep, _ = errors(sc, t, [rec["states"]["main"][k] for k in ks], [rec["states"]["supply"][k] for k in ks],
+                           None)
+    ref = run_faulted(sc, [], keep_series=True)
+    assert ref.series is not None
+    base, _, _, _ = errors(sc, ref.series["t"], ref.series["eta_m"], ref.series["eta_s"], None)
+    assert mx <= base + 1.0  # RESTART_ALLOWANCE_M: a second or two without estimates, commands held
+    assert sep >= SAFETY_SEPARATION_M
+
+
+@pytest.mark.timeout(120)
+def test_faults_from_the_scenario_file_act_in_the_services(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from benchmarks.fault_table import ROOT, SCENARIO
+    from shared.faults import run_faulted
+    from shared.scenario import load_scenario
+
+    path = tmp_path / "faulty.toml"
+    path.write_text(f'base = "{SCENARIO}"\nname = "faulty"\nduration_s = 15.0\n\n'
+                    '[[faults]]\nkind = "drop"\nkey = "meas/*"\np = 0.3\nstart_s = 2.0\n\n'
+                    '[[faults]]\nkind = "delay"\nkey = "est"\ndelay_s = 0.3\njitter_s = 0.2\n')
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", str(path), "--clock", "lockstep", "--viewer",
+                        "none", "--no-logger", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=100)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    ref = run_faulted(load_scenario(path), [])
+    assert len(ref.events) > 100
+    assert json.loads((out / "metrics.json").read_text())["state_digest"] == ref.metrics["state_digest"]

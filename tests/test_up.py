@@ -1,0 +1,270 @@
+"""``shipsync up``: every service a real process on 127.0.0.1, in lockstep and in real time.
+
+Tolerances, stated:
+* lockstep equals ``shipsync sim`` exactly (``state_digest`` and every metric but the wall time);
+* real time, 20 s at the default rates: every 10 Hz topic within 2 % of rate × duration; 1 Hz topics
+  (health, mode) within one message, since 2 % of 20 is less than one; the supply ship converges as in
+  one process: final position error within 5 % of ``shipsync sim``'s and separation within 2 m (real time
+  differs from lockstep by design: a measurement reaches the thrusters within its own period instead of
+  one tick per hop, so the trajectories are close, not equal).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+
+from services.sim import simulate
+from shared.bus import BusOptions, open_session
+from shared.nodes import build_nodes
+from shared.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+PY = sys.executable
+PAPER = str(REPO / "scenarios" / "paper.toml")
+STEPPED = ("plant-main", "plant-supply", "sensor-main", "sensor-supply", "observer", "controller", "helm")
+QUIET = ["--no-logger", "--viewer", "none"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def up(*argv: str) -> list[str]:
+    return [PY, "-m", "services.cli", "up", PAPER, *argv]
+
+
+def sim_metrics(duration: float) -> dict[str, Any]:
+    return simulate(load_scenario(PAPER).with_overrides(duration_s=duration), None, mcap=False)[0]
+
+
+def sim_counts(duration: float) -> Counter[str]:
+    """How many messages each key carries when the same nodes step in one process."""
+    sc = load_scenario(PAPER).with_overrides(duration_s=duration)
+    nodes = build_nodes(sc).values()
+    inbox: dict[str, Any] = {}
+    counts: Counter[str] = Counter()
+    for k in range(sc.steps + 1):
+        outs = [m for n in nodes for m in n.step(k, inbox)]
+        inbox.update(outs)
+        counts.update(suffix for suffix, _ in outs)
+    return counts
+
+
+def same(a: Any, b: Any) -> bool:
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+
+class Spy:
+    """A plain zenoh subscriber on ``shipsync/**`` that counts samples per key."""
+
+    def __init__(self, session: Any) -> None:
+        self.counts: Counter[str] = Counter()
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber("shipsync/**", self._on)
+
+    def _on(self, sample: Any) -> None:
+        with self.lock:
+            self.counts[str(sample.key_expr)] += 1
+
+    def snapshot(self) -> Counter[str]:
+        with self.lock:
+            return Counter(self.counts)
+
+
+def kill_tree(p: subprocess.Popen[Any]) -> None:
+    """SIGTERM the launcher (it stops its children), then SIGKILL whatever is left, by pid."""
+    try:
+        kids = psutil.Process(p.pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        kids = []
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+    for k in kids:
+        if k.is_running():
+            k.kill()
+
+
+@pytest.mark.timeout(240)
+def test_lockstep_up_equals_sim_bit_for_bit(tmp_path: Path) -> None:
+    out = tmp_path / "up"
+    p = subprocess.Popen(up("--clock", "lockstep", "--duration", "120", "--out", str(out), *QUIET),
+                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = p.communicate(timeout=200)
+    finally:
+        kill_tree(p)
+    assert p.returncode == 0, err[-3000:]
+    got = json.loads((out / "metrics.json").read_text())
+    want = sim_metrics(120.0)
+    assert got["state_digest"] == want["state_digest"]
+    assert set(got) == set(want)
+    for k in set(want) - {"wall_s", "realtime_factor"}:
+        assert same(got[k], want[k]), (k, got[k], want[k])
+    bus = json.loads((out / "bus.json").read_text())
+    assert all(bus["services"][s]["steps"] == 1201 for s in STEPPED)
+    assert all(code == 0 for code in bus["exit"].values()), bus["exit"]
+
+
+@pytest.mark.timeout(120)
+def test_a_killed_service_is_detected_named_and_the_rest_stopped(tmp_path: Path) -> None:
+    p = subprocess.Popen(up("--clock", "realtime", "--duration", "120", "--out", str(tmp_path), *QUIET),
+                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines: queue.SimpleQueue[tuple[float, str]] = queue.SimpleQueue()
+
+    def pump() -> None:
+        assert p.stderr is not None
+        for line in p.stderr:
+            lines.put((time.monotonic(), line))
+
+    threading.Thread(target=pump, daemon=True).start()
+
+    def wait_line(needle: str, timeout: float) -> tuple[float, str]:
+        deadline = time.monotonic() + timeout
+        seen = []
+        while time.monotonic() < deadline:
+            try:
+                t, line = lines.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            seen.append(line)
+            if needle in line:
+                return t, line
+        raise AssertionError(f"no {needle!r} from the launcher: {''.join(seen)[-2000:]}")
+
+    try:
+        wait_line("services alive", 60)
+        time.sleep(1.5)  # running
+        kids = {c.pid: c for c in psutil.Process(p.pid).children()}
+        observer = [c for c in kids.values() if "services.observer" in c.cmdline()]
+        assert len(observer) == 1
+        t_kill = time.monotonic()
+        observer[0].kill()
+        t_seen, line = wait_line("died", 10)
+        assert "observer" in line and "SIGKILL" in line
+        assert t_seen - t_kill < 1.0, f"detected {t_seen - t_kill:.2f} s after the kill"
+        p.wait(timeout=30)
+        assert p.returncode == 1
+        assert not any(c.is_running() and c.status() != psutil.STATUS_ZOMBIE for c in kids.values())
+    finally:
+        kill_tree(p)
+
+
+@pytest.mark.timeout(180)
+def test_two_run_ids_on_one_bus_do_not_mix(tmp_path: Path) -> None:
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    duration = 30.0
+    procs: dict[str, subprocess.Popen[str]] = {}
+    with open_session(BusOptions(run_id="spy", listen=(hub,))) as session:
+        spy = Spy(session)
+        try:
+            for run in ("isoA", "isoB"):
+                procs[run] = subprocess.Popen(
+                    up("--clock", "lockstep", "--duration", str(duration), "--run-id", run, "--connect", hub,
+                       "--out", str(tmp_path / run), *QUIET),
+                    cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            errs = {run: p.communicate(timeout=150)[1] for run, p in procs.items()}
+        finally:
+            for p in procs.values():
+                kill_tree(p)
+        time.sleep(0.3)
+        counts = spy.snapshot()
+    want = sim_metrics(duration)["state_digest"]
+    expected = sim_counts(duration)
+    for run, p in procs.items():
+        assert p.returncode == 0, errs[run][-3000:]
+        assert json.loads((tmp_path / run / "metrics.json").read_text())["state_digest"] == want, run
+        for key, n in expected.items():  # exactly what one process publishes: nothing lost, doubled, mixed
+            assert counts[f"shipsync/{run}/{key}"] == n, (run, key, counts[f"shipsync/{run}/{key}"], n)
+        assert counts[f"shipsync/{run}/clock/tick"] == round(duration * 10) + 2  # ticks 0…300 and the stop
+    assert {k.split("/")[1] for k in counts} == {"isoA", "isoB"}  # nothing anywhere else (no "default")
+
+
+# --------------------------------------------------------------------------------------------
+# one 20 s real-time run, several checks
+# --------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    out = tmp_path_factory.mktemp("rt")
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    run = f"rt{os.getpid()}"
+    with open_session(BusOptions(run_id="spy", listen=(hub,))) as session:
+        spy = Spy(session)
+        p = subprocess.Popen(up("--clock", "realtime", "--duration", "20", "--run-id", run, "--connect", hub,
+                                "--out", str(out), *QUIET),
+                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            _, err = p.communicate(timeout=120)
+        finally:
+            kill_tree(p)
+        time.sleep(0.3)
+        counts = spy.snapshot()
+    prefix = f"shipsync/{run}/"
+    yield {
+        "code": p.returncode, "err": err, "out": out,
+        "counts": {k[len(prefix):]: n for k, n in counts.items() if k.startswith(prefix)},
+        "metrics": json.loads((out / "metrics.json").read_text()) if p.returncode == 0 else {},
+        "bus": json.loads((out / "bus.json").read_text()),
+    }
+
+
+@pytest.mark.timeout(200)
+def test_realtime_message_counts_match_the_rates(realtime_run: dict[str, Any]) -> None:
+    assert realtime_run["code"] == 0, realtime_run["err"][-3000:]
+    counts = realtime_run["counts"]
+    duration, tick_hz, sensor_hz, health_hz = 20.0, 10.0, 10.0, 1.0
+    for key in ("state/main", "state/supply", "pose/main", "pose/supply", "cmd/main", "cmd/supply", "est"):
+        assert abs(counts.get(key, 0) - tick_hz * duration) <= 0.02 * tick_hz * duration, (key, counts.get(key))
+    for key in ("meas/main", "meas/supply"):
+        assert abs(counts.get(key, 0) - sensor_hz * duration) <= 0.02 * sensor_hz * duration, (key, counts.get(key))
+    for key in [f"health/{s}" for s in STEPPED] + ["mode"]:
+        assert abs(counts.get(key, 0) - health_hz * duration) <= 1, (key, counts.get(key))
+
+
+@pytest.mark.timeout(200)
+def test_realtime_supply_ship_converges_as_in_one_process(realtime_run: dict[str, Any]) -> None:
+    assert realtime_run["code"] == 0, realtime_run["err"][-3000:]
+    got, want = realtime_run["metrics"], sim_metrics(20.0)
+    assert got["steps"] == want["steps"] == 201
+    assert abs(got["final_error_xy_m"] - want["final_error_xy_m"]) <= 0.05 * want["final_error_xy_m"]
+    assert abs(got["min_separation_m"] - want["min_separation_m"]) <= 2.0
+    assert got["final_error_xy_m"] < 0.8 * math.hypot(40.0, 20.0)  # it closes in from 45 m off station
+    services = realtime_run["bus"]["services"]
+    for s in STEPPED:
+        assert services[s]["steps"] == 201 and services[s]["rejected"] == 0, (s, services[s])
+
+
+@pytest.mark.timeout(200)
+def test_realtime_measurement_reaches_the_thrusters_within_its_period(realtime_run: dict[str, Any]) -> None:
+    """The phase chain works: measurement → observer → controller → plant inside one 100 ms period, not
+    one period per hop (which would put the median near 300 ms). Speed itself is a benchmark."""
+    assert realtime_run["code"] == 0, realtime_run["err"][-3000:]
+    plant = realtime_run["bus"]["services"]["plant-supply"]
+    assert plant["latency_n"] >= 150  # one per measurement that reached the thrusters
+    assert 0.0 < plant["latency_p50_ms"] < 100.0
+    assert realtime_run["bus"]["first_step_s"] is not None

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from shared.contract import encode, kind_for_suffix
+from shared.contract import ModeKind, encode, kind_for_suffix
 from shared.errors import UserError
 from shared.metrics import MetricsAccumulator
 from shared.nodes import build_nodes
@@ -104,7 +104,19 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"--out {out}: cannot create the folder: {exc.strerror}") from None
     interactive = sys.stderr.isatty() and not args.quiet
-    if interactive:
+    if sc.faults:
+        # the faulted reference puts every message through encode → faults → validation, as lockstep does
+        from shared.faults import run_faulted
+
+        fr = run_faulted(sc, [], keep_series=not args.no_report)
+        metrics = fr.metrics
+        acc = MetricsAccumulator(sc, keep_series=True)
+        acc.series = fr.series or acc.series
+        args.no_mcap = True
+        print(f"{sc.path}: {len(sc.faults)} [[faults]] table(s): ran the in-process faulted reference "
+              f"({len(fr.events)} faults injected, modes {' → '.join(ModeKind(m[1]).name for m in fr.modes)}); "
+              "for a recording use: shipsync up --clock lockstep", file=sys.stderr)
+    elif interactive:
         from rich.progress import Progress
 
         with Progress(transient=True) as bar:

@@ -71,7 +71,7 @@ MODE = "mode"
 HEALTH = "health/{service}"
 TICK = "clock/tick"
 ACK = "clock/ack/{service}"
-FAULTS = "faults"
+FAULTS = "faults/{service}"
 ALIVE = "alive/{service}"
 
 SERVICES: tuple[str, ...] = (

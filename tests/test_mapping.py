@@ -144,12 +144,13 @@ def test_true_station_velocity_and_acceleration() -> None:
 
 def test_sequence_gaps_become_drops() -> None:
     m = Mapper(None)
-    seqs = [1, 2, 3, 6, 7, 7, 8, 12]
+    # a gap of 2, a duplicate, a reordered one, a gap of 3, a restarted publisher, a gap of 1
+    seqs = [1, 2, 3, 6, 7, 7, 5, *range(8, 250), 253, 1, 2, 4]
     rows = []
     for i, s in enumerate(seqs):
         rows += m.add("state/main", [ShipState(0.1 * i, "plant-main", s, "main", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))])
     drops = _rows_by_path(rows)["/bus/drops/state/main"][1]["scalars"]
-    assert list(drops) == [0.0, 2.0, 5.0]
+    assert list(drops) == [0.0, 2.0, 5.0, 6.0]
 
 
 def test_modes_and_faults_are_events() -> None:

@@ -239,24 +239,36 @@ class _Diff:
 
 
 class _Gaps:
-    """Cumulative forward sequence gaps of one key (what was lost before this reader saw it)."""
+    """Cumulative forward sequence gaps of one key (what was lost before this reader saw it).
+
+    A sequence number at or below the last one is a duplicate or a late (reordered) message and counts
+    nothing; one far below it (more than ``RESTART`` back) is a restarted publisher counting afresh.
+    """
+
+    RESTART = 100
 
     def __init__(self) -> None:
         self.last: int | None = None
         self.total = 0
 
     def add(self, t: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        prev = np.concatenate([[seq[0] - 1 if self.last is None else self.last], seq[:-1]])
-        gaps = np.clip(seq - prev - 1, 0, None)
-        cum = self.total + np.cumsum(gaps)
-        first = self.last is None
-        self.last, self.total = int(max(seq[-1], self.last or seq[-1])), int(cum[-1])
-        changed = gaps > 0
-        if first:
-            changed[0] = True  # a zero at the start, so that the plot starts when the key does
-        if not changed.any():
+        ts, totals = [], []
+        for ti, s in zip(t.tolist(), seq.tolist(), strict=True):
+            if self.last is None:
+                self.last = s
+                ts.append(ti)  # a zero at the start, so that the plot starts when the key does
+                totals.append(self.total)
+            elif s > self.last:
+                if s > self.last + 1:
+                    self.total += s - self.last - 1
+                    ts.append(ti)
+                    totals.append(self.total)
+                self.last = s
+            elif s < self.last - self.RESTART:
+                self.last = s
+        if not ts:
             return None
-        return t[changed], cum[changed].astype(np.float64)
+        return np.array(ts, dtype=np.float64), np.array(totals, dtype=np.float64)
 
 
 def _path_part(name: str) -> str:

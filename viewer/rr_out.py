@@ -190,7 +190,15 @@ def attach(rec: Any, mode: str, blueprint: Any, *, out: Path | None = None, web_
         rec.save(out, default_blueprint=blueprint)
         return Sink(mode, path=out)
     if mode == "spawn":
-        rec.spawn(port=spawn_port, default_blueprint=blueprint, executable_path=rerun_executable())
+        import rerun as rr
+
+        exe = rerun_executable()
+        if exe is None:
+            raise ViewerError("no rerun executable next to the interpreter or on PATH (pip install rerun-sdk)")
+        try:
+            rr.spawn(port=spawn_port, default_blueprint=blueprint, executable_path=exe, recording=rec)
+        except RuntimeError as exc:  # the viewer process did not come up
+            raise ViewerError(f"cannot start the native viewer: {exc}") from None
         return Sink(mode)
     if mode == "web":
         sink = serve_web(web_port, grpc_port)

@@ -257,3 +257,7 @@ def test_help_and_bad_arguments(tmp_path: Path) -> None:
     p = bridge("--scenario", str(tmp_path / "missing.toml"), "--viewer", "none")
     assert p.returncode == 2
     assert p.stderr.startswith("shipsync-viewer: error: ") and p.stderr.count("\n") == 1, p.stderr
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = subprocess.run([PY, "-m", "viewer.bridge", "--viewer", "spawn"], capture_output=True, text=True,
+                       timeout=30, cwd=REPO, env=env)
+    assert p.returncode == 2 and "no display" in p.stderr and p.stderr.count("\n") == 1, p.stderr

@@ -190,11 +190,14 @@ def test_bad_recordings_are_one_line_errors(tmp_path: Path, content: bytes) -> N
     assert "Traceback" not in p.stderr
 
 
-def test_missing_recording_and_bad_arguments(tmp_path: Path) -> None:
+def test_missing_recording_and_bad_arguments(tmp_path: Path, recording: Path) -> None:
     p = _view(str(tmp_path / "nope.mcap"))
     assert p.returncode == 2 and "no such recording" in p.stderr
     p = _view(str(tmp_path / "nope.mcap"), "--viewer", "teleport")
     assert p.returncode == 2 and "invalid choice" in p.stderr
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = _view(str(recording), "--viewer", "spawn", env=env)
+    assert p.returncode == 2 and "no display" in p.stderr and p.stderr.count("\n") == 1, p.stderr
 
 
 def test_save_refuses_to_overwrite_the_recording(recording: Path, tmp_path: Path) -> None:

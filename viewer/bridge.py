@@ -180,8 +180,11 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
                 writer.close()
     finally:
         if rec is not None:
-            # bounded: a web viewer that stopped reading must not keep the bridge from exiting
-            rec.flush(timeout_sec=10.0)
+            # bounded: a viewer that stopped reading must not keep the bridge from exiting
+            try:
+                rec.flush(timeout_sec=10.0)
+            except RuntimeError as exc:
+                print(f"shipsync-viewer: warning: not everything reached the viewer: {exc}", file=sys.stderr)
             rec.disconnect()
         sink.close()
     return 0
@@ -259,8 +262,9 @@ def cli(argv: list[str] | None = None) -> int:
         parser.error(f"--batch-ms {args.batch_ms}: must be within [1, 1000]")
     mode = args.viewer or default_mode()
     if mode == "spawn" and not has_display():
-        print("shipsync-viewer: warning: no $DISPLAY or $WAYLAND_DISPLAY; the native viewer may not open",
-              file=sys.stderr)
+        print("shipsync-viewer: error: --viewer spawn: no display ($DISPLAY, $WAYLAND_DISPLAY) for the native "
+              "viewer; use --viewer web or --viewer save", file=sys.stderr)
+        return 2
     opts = BridgeOptions(viewer=mode, out=args.out, scenario=args.scenario, web_port=args.web_port,
                          grpc_port=args.grpc_port, spawn_port=args.spawn_port, batch_ms=args.batch_ms)
     bus = bus_options(args, service=SERVICE)

@@ -120,10 +120,16 @@ def run(args: argparse.Namespace) -> int:
     out = args.save or src.with_suffix(".rrd")
     if mode == "save" and out.resolve() == src.resolve():
         raise UserError(f"--save {out}: would overwrite the recording")
+    if mode == "spawn" and not rr_out.has_display():
+        raise UserError("--viewer spawn: no display ($DISPLAY, $WAYLAND_DISPLAY) for the native viewer; "
+                        "use --viewer web or --save OUT.rrd")
     t0 = time.perf_counter()
     rec = rr_out.new_recording(name=src.stem if src.stem != "run" else src.parent.name or src.stem)
-    sink = rr_out.attach(rec, mode, build_blueprint(), out=out, web_port=args.web_port,
-                         grpc_port=args.grpc_port)
+    try:
+        sink = rr_out.attach(rec, mode, build_blueprint(), out=out, web_port=args.web_port,
+                             grpc_port=args.grpc_port)
+    except (rr_out.ViewerError, OSError) as exc:
+        raise UserError(f"--viewer {mode}: {exc}") from None
     try:
         stats = load(src, rec, scenario=args.scenario)
         rec.flush()

@@ -71,7 +71,7 @@ MODE = "mode"
 HEALTH = "health/{service}"
 TICK = "clock/tick"
 ACK = "clock/ack/{service}"
-FAULTS = "faults/{service}"
+FAULTS = "faults"  # FaultEvents go on faults/{service}: one sequence per injecting service
 ALIVE = "alive/{service}"
 
 SERVICES: tuple[str, ...] = (

@@ -137,18 +137,18 @@ def test_epoch_is_taken_from_any_message(tmp_path: Path) -> None:
     port = free_port()
     run = f"ep{port}"
     node = Follower()
-    epoch = time.time_ns() + 400_000_000
     opts = LoopOptions(clock="realtime", tick_hz=50.0, last_tick=20)
     result: list[int] = []
     with open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",))) as hub:
         t = threading.Thread(target=lambda: result.append(run_service(
             node, BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)), opts, log=lambda _l: None)))
         t.start()
-        w = Writer(hub, run, epoch_ns=epoch)
+        w = Writer(hub, run)
         deadline = time.monotonic() + 10
         while not w.publisher("meas/main").matching_status and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.2)
+        epoch = w.epoch_ns = time.time_ns() + 300_000_000  # tick 0 a little after this message
         w.publish("meas/main", Measurement(0.0, "sensor-main", 1, "main", (0.0, 0.0, 0.0)), 0.0, 0)
         t.join(timeout=20)
     assert result == [0]

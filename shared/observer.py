@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass
 
 from shared.control import Gains
+from shared.plant import rk4_update
 from shared.vessel import Vec3, Vessel, wrap
 
 ZERO: Vec3 = (0.0, 0.0, 0.0)
@@ -88,14 +89,7 @@ class SyncObserver:
         k3 = f(c, s, eta_s, e, _add4(x0, h, k2), correct)
         k4 = f(c, s, eta_s, e, _add4(x0, dt, k3), correct)
         w = dt / 6.0
-        new = tuple(
-            (
-                xi[0] + w * (a[0] + 2.0 * b[0] + 2.0 * cc[0] + d[0]),
-                xi[1] + w * (a[1] + 2.0 * b[1] + 2.0 * cc[1] + d[1]),
-                xi[2] + w * (a[2] + 2.0 * b[2] + 2.0 * cc[2] + d[2]),
-            )
-            for xi, a, b, cc, d in zip(x0, k1, k2, k3, k4, strict=True)
-        )
+        new = [rk4_update(x0[i], w, k1[i], k2[i], k3[i], k4[i]) for i in range(4)]
         before = self.eta_m_dot_hat
         self.x = ObserverState(*new)
         # (11) is d/dt(η̂̇_s − ê̇); its RK4 increment over the step is exact for the held measurement.
@@ -136,8 +130,14 @@ class SyncObserver:
 
 def _add4(x: tuple[Vec3, Vec3, Vec3, Vec3], h: float,
           k: tuple[Vec3, Vec3, Vec3, Vec3]) -> tuple[Vec3, Vec3, Vec3, Vec3]:
-    return tuple(  # type: ignore[return-value]
-        (a[0] + h * b[0], a[1] + h * b[1], a[2] + h * b[2]) for a, b in zip(x, k, strict=True)
+    # unrolled: this runs four times per observer step, and generator expressions cost microseconds
+    a, b, c, d = x
+    ka, kb, kc, kd = k
+    return (
+        (a[0] + h * ka[0], a[1] + h * ka[1], a[2] + h * ka[2]),
+        (b[0] + h * kb[0], b[1] + h * kb[1], b[2] + h * kb[2]),
+        (c[0] + h * kc[0], c[1] + h * kc[1], c[2] + h * kc[2]),
+        (d[0] + h * kd[0], d[1] + h * kd[1], d[2] + h * kd[2]),
     )
 
 

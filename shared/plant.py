@@ -107,8 +107,8 @@ class Plant:
         k3e, k3n = f(_axpy(eta, h, k2e), _axpy(nu, h, k2n), total)
         k4e, k4n = f(_axpy(eta, dt, k3e), _axpy(nu, dt, k3n), total)
         w = dt / 6.0
-        self.eta = _rk4(eta, w, k1e, k2e, k3e, k4e)
-        self.nu = _rk4(nu, w, k1n, k2n, k3n, k4n)
+        self.eta = rk4_update(eta, w, k1e, k2e, k3e, k4e)
+        self.nu = rk4_update(nu, w, k1n, k2n, k3n, k4n)
         self.tau, self.tau_env = tau, env
         if self.want_nu_dot:
             self.nu_dot = f(self.eta, self.nu, total)[1]
@@ -120,7 +120,7 @@ def _axpy(x: Vec3, a: float, y: Vec3) -> Vec3:
     return (x[0] + a * y[0], x[1] + a * y[1], x[2] + a * y[2])
 
 
-def _rk4(x: Vec3, w: float, k1: Vec3, k2: Vec3, k3: Vec3, k4: Vec3) -> Vec3:
+def rk4_update(x: Vec3, w: float, k1: Vec3, k2: Vec3, k3: Vec3, k4: Vec3) -> Vec3:
     return (
         x[0] + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
         x[1] + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),

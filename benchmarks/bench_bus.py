@@ -2,9 +2,11 @@
 
 * ``rtt``: two processes, a raw Zenoh put and a callback echo (the floor any protocol on this bus
   pays), configured like the services (peer, loopback, BLOCK + express). Round trips after a warm-up.
+* ``fanout7``: the same with 7 echo processes answering one put: the lockstep pattern (tick out to
+  seven services, seven acks back) without any work or protocol, i.e. its floor on this machine.
 * ``lockstep``: ``shipsync up --clock lockstep`` on ``paper`` (7 stepped services + clock); the clock's
-  tick period (tick put → last acknowledgement). Pairs (ping-pong, lockstep run) are interleaved and each
-  pair gives a ratio tick / round trip; the medians are reported.
+  tick period (tick put → last acknowledgement). Triples (ping-pong, fan-out, lockstep run) are
+  interleaved; each gives the ratios tick / round trip and tick / fan-out floor; medians reported.
 * ``realtime``: ``shipsync up --clock realtime`` on ``paper`` at 100 and 500 Hz (a scenario laid over
   ``paper`` with the rates changed): per service the wake-up lateness (period jitter) p50/p99/max and
   overruns; on ``plant-supply`` the measurement → applied thrust latency. Also the launcher's start-up:
@@ -36,17 +38,17 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 # ping-pong
 # --------------------------------------------------------------------------------------------
 
-def _keys(run: str) -> tuple[str, str]:
-    return f"shipsync/{run}/bench/ping", f"shipsync/{run}/bench/pong"
+def _keys(run: str, index: int = 0) -> tuple[str, str]:
+    return f"shipsync/{run}/bench/ping", f"shipsync/{run}/bench/pong/{index}"
 
 
-def pong(hub: str, run: str) -> int:
+def pong(hub: str, run: str, index: int) -> int:
     """Echo every ping back until a payload ``b"stop"``."""
     import zenoh
 
     from shared.bus import BusOptions, zenoh_config
 
-    ping_key, pong_key = _keys(run)
+    ping_key, pong_key = _keys(run, index)
     done = threading.Event()
     with zenoh.open(zenoh_config(BusOptions(run_id=run, connect=(hub,)))) as s:
         pub = s.declare_publisher(pong_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -58,13 +60,16 @@ def pong(hub: str, run: str) -> int:
             pub.put(data)
 
         s.declare_subscriber(ping_key, zenoh.handlers.Callback(on, indirect=False))
-        s.liveliness().declare_token(f"shipsync/{run}/alive/pong")
+        token = s.liveliness().declare_token(f"shipsync/{run}/alive/pong{index}")  # held: dropped = undeclared
         done.wait(120)
+        token.undeclare()
         time.sleep(0.1)
     return 0
 
 
-def ping_pong(rounds: int, warmup: int = 200) -> dict[str, Any]:
+def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]:
+    """One put, ``echoes`` processes answer; a round ends with the last answer. With 7 echoes this is
+    the lockstep pattern with no work at all (tick fan-out, ack fan-in): the protocol's floor."""
     import zenoh
 
     from shared.bus import AliveWatcher, BusOptions, zenoh_config
@@ -72,38 +77,53 @@ def ping_pong(rounds: int, warmup: int = 200) -> dict[str, Any]:
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
     run = f"pp{port}"
-    ping_key, pong_key = _keys(run)
-    proc = subprocess.Popen([PY, "-m", "benchmarks.bench_bus", "--pong", "--hub", hub, "--run-id", run],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ping_key, _ = _keys(run)
+    procs = [subprocess.Popen([PY, "-m", "benchmarks.bench_bus", "--pong", "--hub", hub, "--run-id", run,
+                               "--index", str(i)],
+                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for i in range(echoes)]
     rtts: list[float] = []
     try:
         with zenoh.open(zenoh_config(BusOptions(run_id=run, listen=(hub,)))) as s:
             got = threading.Event()
-            s.declare_subscriber(pong_key, zenoh.handlers.Callback(lambda _s: got.set(), indirect=False))
+            lock = threading.Lock()
+            count = [0]
+
+            def on(_sample: Any) -> None:
+                with lock:
+                    count[0] += 1
+                    if count[0] == echoes:
+                        got.set()
+
+            s.declare_subscriber(f"shipsync/{run}/bench/pong/*", zenoh.handlers.Callback(on, indirect=False))
             pub = s.declare_publisher(ping_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
             watcher = AliveWatcher(s, run)
-            if watcher.wait_for(["pong"], 30.0):
-                raise RuntimeError("the echo process did not come up")
+            missing = watcher.wait_for([f"pong{i}" for i in range(echoes)], 30.0)
+            if missing:
+                raise RuntimeError(f"echo processes did not come up: {sorted(missing)}")
             time.sleep(0.3)  # routes settle (see shared.lockstep)
             payload = b"x" * 64
             for i in range(warmup + rounds):
+                with lock:
+                    count[0] = 0
                 got.clear()
                 t0 = time.perf_counter_ns()
                 pub.put(payload)
                 if not got.wait(2.0):
-                    raise RuntimeError(f"round trip {i} lost")
+                    raise RuntimeError(f"round {i} lost")
                 if i >= warmup:
                     rtts.append((time.perf_counter_ns() - t0) / 1e6)
             pub.put(b"stop")
             watcher.close()
     finally:
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return {"rounds": len(rtts), "p50_ms": percentile(rtts, 50), "p99_ms": percentile(rtts, 99),
-            "mean_ms": sum(rtts) / len(rtts)}
+        for proc in procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    return {"echoes": echoes, "rounds": len(rtts), "p50_ms": percentile(rtts, 50),
+            "p99_ms": percentile(rtts, 99), "mean_ms": sum(rtts) / len(rtts)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -168,9 +188,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--hub", help=argparse.SUPPRESS)
     ap.add_argument("--run-id", help=argparse.SUPPRESS)
+    ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.pong:
-        return pong(a.hub, a.run_id)
+        return pong(a.hub, a.run_id, a.index)
     if a.quick:
         a.pairs, a.rounds, a.lockstep_duration, a.rt_seconds, a.rt500_seconds = 1, 500, 30.0, 10.0, 5.0
     result: dict[str, Any] = {"pairs": []}
@@ -179,8 +200,12 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(a.pairs):
             log(f"bench_bus: pair {i + 1}/{a.pairs}: ping-pong, then lockstep {a.lockstep_duration:g} s")
             rtt = ping_pong(a.rounds)
+            fan = ping_pong(a.rounds // 2, echoes=7)
             ls = lockstep_once(a.lockstep_duration, tmp, i)
-            result["pairs"].append({"rtt": rtt, "lockstep": ls, "ratio_p50": ls["tick_p50_ms"] / rtt["p50_ms"]})
+            result["pairs"].append({"rtt": rtt, "fanout7": fan, "lockstep": ls,
+                                    "ratio_p50": ls["tick_p50_ms"] / rtt["p50_ms"],
+                                    "fanout7_over_rtt": fan["p50_ms"] / rtt["p50_ms"],
+                                    "tick_over_fanout7": ls["tick_p50_ms"] / fan["p50_ms"]})
         pairs = result["pairs"]
         result["rtt_p50_ms"] = median([p["rtt"]["p50_ms"] for p in pairs])
         result["rtt_p99_ms"] = median([p["rtt"]["p99_ms"] for p in pairs])
@@ -188,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
         result["tick_p99_ms"] = median([p["lockstep"]["tick_p99_ms"] for p in pairs])
         result["ticks_per_s"] = median([p["lockstep"]["ticks_per_s"] for p in pairs])
         result["tick_over_rtt"] = median([p["ratio_p50"] for p in pairs])
+        result["fanout7_p50_ms"] = median([p["fanout7"]["p50_ms"] for p in pairs])
+        result["fanout7_over_rtt"] = median([p["fanout7_over_rtt"] for p in pairs])
+        result["tick_over_fanout7"] = median([p["tick_over_fanout7"] for p in pairs])
         result["startup_alive_s"] = median([p["lockstep"]["alive_s"] for p in pairs])
         result["startup_first_step_s"] = median([p["lockstep"]["first_step_s"] for p in pairs])
         result["realtime"] = {}

@@ -395,12 +395,11 @@ def run(args: argparse.Namespace) -> int:
         alive_s: float | None = None
         run_start = time.monotonic()
         try:
-            missing = _wait_alive(launcher, alive, stop, args.alive_timeout)
+            _wait_alive(launcher, alive, stop, args.alive_timeout)
             if stop:
                 raise KeyboardInterrupt
             alive_s = time.monotonic() - launcher.t0
-            launcher.say(f"all {len(launcher.children)} services alive after {alive_s:.2f} s"
-                         + (f" (not alive: {', '.join(missing)})" if missing else ""))
+            launcher.say(f"all {len(launcher.children)} services alive after {alive_s:.2f} s")
             run_start = time.monotonic()
             if args.clock == "realtime":
                 from shared.lockstep import ClockOptions, announce_start
@@ -493,14 +492,15 @@ def _check_deaths(launcher: Launcher) -> None:
                             f"after launch; see {launcher.out / 'logs' / (c.name + '.log')}")
 
 
-def _wait_alive(launcher: Launcher, alive: AliveWatcher, stop: StopFlag, timeout: float) -> list[str]:
+def _wait_alive(launcher: Launcher, alive: AliveWatcher, stop: StopFlag, timeout: float) -> None:
+    """Until every child holds its liveliness token (one that already finished counts as alive)."""
     want = [c.name for c in launcher.children]
     deadline = time.monotonic() + timeout
     while True:
         _check_deaths(launcher)
         missing = sorted(set(want) - alive.snapshot() - {c.name for c in launcher.children if c.poll() == 0})
         if not missing or stop:
-            return []
+            return
         if time.monotonic() > deadline:
             raise RunFailedError(f"not alive after {timeout:g} s: {', '.join(missing)}")
         alive.wait_for(want, 0.05)

@@ -5,11 +5,13 @@ Real time. Tick ``k`` of a run falls at wall time ``epoch + k·dt/speed``; every
 receives, see :mod:`shared.bus`), so they agree on ``k`` and on sim time ``t_k = k·dt``. A service
 steps at ``epoch + k·dt/speed + phase``, an absolute deadline (no drift). The default phases put the
 chain sensor → observer → controller → plant a fraction of a millisecond apart
-(:func:`default_phase_s`), so a measurement reaches the thrusters within the same period. It measures
-the lateness of every wake-up (jitter), counts overruns (a step that ends after the next deadline;
-missed ticks are stepped late, never skipped, so the dynamics keep their time base), and on plants the
-latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and controller) to
-the moment the plant applies the thrust.
+(:func:`default_phase_s`), so a measurement reaches the thrusters within the same period; at its
+phase a service waits briefly (at most a quarter period, 5 ms) for this tick's message on an input
+produced earlier in the period (:func:`same_period_inputs`), so that a slow hop costs its own delay,
+not a period. It measures the lateness of every wake-up (jitter), counts overruns (a step that ends
+after the next deadline; missed ticks are stepped late, never skipped, so the dynamics keep their time
+base), and on plants the latency from measurement (``origin_ns`` stamped by the sensor, carried by
+observer and controller) to the moment the plant applies the thrust.
 
 Lockstep (see :mod:`shared.lockstep`). The service waits for ``Tick k``, then for every ``(key, seq)``
 of the tick's ``expect`` list on the keys it reads, steps on the messages put at ticks ``< k`` only
@@ -103,6 +105,7 @@ class LoopOptions:
     rt_priority: int = 0            # > 0: SCHED_FIFO priority for the process (needs privileges)
     sensor_every: int = 1           # sensor period in ticks (measurements are waited for on those ticks)
     fresh_wait_s: float | None = None  # real time: longest wait for this tick's input; None = default
+    settle_s: float = 0.2           # lockstep: tick 0 waits this long after this service saw everyone alive
 
     @property
     def dt(self) -> float:
@@ -281,6 +284,7 @@ class ServiceLoop:
         self.arrived: set[tuple[str, int, int]] = set()
         self.waiting: tuple[int, float, list[str]] | None = None  # tick, since (monotonic), missing
         self.seen_tick = False
+        self.all_alive_at: float | None = None  # lockstep: when this service first saw tick 0's tokens
         self.rejoin_k = -1  # the tick a restarted service joined at
         self.alive: AliveWatcher | None = None
         self.reader: Reader
@@ -513,22 +517,34 @@ class ServiceLoop:
         prev = tick.k - 1
         alive = self.alive.alive if self.alive is not None else set()
         inputs = self.inputs
+        tokens = False
         for e in tick.expect:
             if e.key.startswith("alive/"):
+                tokens = True
                 if e.key[6:] not in alive:
                     out.append(e.key)
             elif e.key in inputs and (e.key, e.seq, prev) not in self.arrived:
                 out.append(f"{e.key}#{e.seq}")
+        if tokens and not out:
+            # zenoh routes data to a new subscriber a little after it reports the match: give the
+            # subscriptions behind the tokens time to settle, counted from when this service saw them
+            now = time.monotonic()
+            if self.all_alive_at is None:
+                self.all_alive_at = now
+            if now - self.all_alive_at < self.opts.settle_s:
+                out.append("settling")
         return out
 
     def run_lockstep(self) -> int:
         self.stats.started_ns = self.stats.window_start_ns = time.monotonic_ns()
         with self.lock:
             self._advance()  # a tick may have arrived before the main thread got here
-        while not self.done.wait(0.2):
+        while not self.done.wait(0.05 if self.all_alive_at is None else 0.2):
             if self.stop:
                 break
             with self.lock:
+                if self.waiting is not None:
+                    self._advance()  # time-based conditions (settling) are not woken by a message
                 w = self.waiting
             if w is not None and time.monotonic() - w[1] > self.opts.tick_timeout_s:
                 raise LockstepError(f"{self.service}: tick {w[0]}: still missing {', '.join(w[2][:5])} "

@@ -148,8 +148,11 @@ def test_epoch_is_taken_from_any_message(tmp_path: Path) -> None:
         while not w.publisher("meas/main").matching_status and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.2)
-        epoch = w.epoch_ns = time.time_ns() + 300_000_000  # tick 0 a little after this message
-        w.publish("meas/main", Measurement(0.0, "sensor-main", 1, "main", (0.0, 0.0, 0.0)), 0.0, 0)
+        epoch = w.epoch_ns = time.time_ns() + 500_000_000  # tick 0 a little after this message
+        # until it is heard: a put within moments of a new subscription may vanish (see shared.lockstep)
+        for i in range(8):  # all before tick 0
+            w.publish("meas/main", Measurement(0.0, "sensor-main", i + 1, "main", (0.0, 0.0, 0.0)), 0.0, 0)
+            time.sleep(0.05)
         t.join(timeout=20)
     assert result == [0]
     assert [k for k, _ in node.steps] == list(range(21))

@@ -2,8 +2,9 @@
 
 Tolerances, stated:
 * lockstep equals ``shipsync sim`` exactly (``state_digest`` and every metric but the wall time);
-* real time, 20 s at the default rates: every 10 Hz topic within 2 % of rate × duration; 1 Hz topics
-  (health, mode) within one message, since 2 % of 20 is less than one; the supply ship converges as in
+* real time, 20 s at the default rates: every 10 Hz topic within 2 % of rate × duration; 1 Hz health
+  within one message, since 2 % of 20 is less than one (``mode`` is 1 Hz plus one per mode change, so
+  only its heartbeat is checked); the supply ship converges as in
   one process: final position error within 5 % of ``shipsync sim``'s and separation within 2 m (real time
   differs from lockstep by design: a measurement reaches the thrusters within its own period instead of
   one tick per hop, so the trajectories are close, not equal).
@@ -242,8 +243,10 @@ def test_realtime_message_counts_match_the_rates(realtime_run: dict[str, Any]) -
         assert abs(counts.get(key, 0) - tick_hz * duration) <= 0.02 * tick_hz * duration, (key, counts.get(key))
     for key in ("meas/main", "meas/supply"):
         assert abs(counts.get(key, 0) - sensor_hz * duration) <= 0.02 * sensor_hz * duration, (key, counts.get(key))
-    for key in [f"health/{s}" for s in STEPPED] + ["mode"]:
+    for key in [f"health/{s}" for s in STEPPED]:
         assert abs(counts.get(key, 0) - health_hz * duration) <= 1, (key, counts.get(key))
+    # mode: a 1 Hz heartbeat plus one message per mode change (start-up without an estimate is one)
+    assert counts.get("mode", 0) >= health_hz * duration - 1, counts.get("mode")
 
 
 @pytest.mark.timeout(200)

@@ -13,8 +13,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# the paper's scenario, every service its own process, in lockstep (deterministic, about a minute);
+# real time: .venv/bin/shipsync up scenarios/paper.toml --clock realtime --speed 10
 run: $(STAMP)
-	$(VENV)/bin/shipsync up scenarios/paper.toml --out runs/latest
+	$(VENV)/bin/shipsync up scenarios/paper.toml --clock lockstep --out runs/latest
 
 test: $(STAMP)
 	$(VENV)/bin/pytest -q

@@ -163,7 +163,7 @@ def ensure_venv() -> Path:
         if not py.exists():
             subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True, capture_output=True, timeout=300)
             (VENV / ".gitignore").write_text("*\n")  # keep the venv out of git and out of ruff
-        _log(f"bench_dora: installing {' '.join(want)} into {VENV.relative_to(ROOT)}")
+        _log(f"bench_dora: installing {' '.join(want)} into {VENV}")
         subprocess.run([str(py), "-m", "pip", "install", "-q", *want], check=True, capture_output=True,
                        text=True, timeout=900)
     except subprocess.CalledProcessError as exc:
@@ -171,6 +171,8 @@ def ensure_venv() -> Path:
                               f"{(exc.stderr or '').strip().splitlines()[-1:]}") from None
     except subprocess.TimeoutExpired:
         raise DoraUnavailableError(f"pip install {' '.join(want)}: timed out") from None
+    except OSError as exc:
+        raise DoraUnavailableError(f"creating {VENV}: {exc}") from None
     stamp.write_text("\n".join(want))
     return VENV
 

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 Vec3 = tuple[float, float, float]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
+Nanos = int  # a wall-clock time in ns: sfixed64 on the wire (a 9-byte varint costs more to write)
 
 SHIPS: tuple[str, ...] = ("main", "supply")
 PREFIX = "shipsync"
@@ -99,7 +100,7 @@ class ShipState:
     nu: Vec3
     tau: Vec3 = ZERO3
     tau_env: Vec3 = ZERO3
-    origin_ns: int = 0  # wall time of the measurement behind the applied τ (latency probe)
+    origin_ns: Nanos = 0  # wall time of the measurement behind the applied τ (latency probe)
     nu_dot: Vec3 = ZERO3  # body acceleration at the end of the step (only law (2) uses it)
     KIND: ClassVar[str] = "ShipState"
 
@@ -112,7 +113,7 @@ class Measurement:
     seq: int
     ship: str
     eta: Vec3
-    origin_ns: int = 0  # wall clock when taken
+    origin_ns: Nanos = 0  # wall clock when taken
     KIND: ClassVar[str] = "Measurement"
 
 
@@ -133,7 +134,7 @@ class Estimate:
     eta_m_ddot_hat: Vec3
     corrected: bool = True  # False: predicted without fresh measurements
     meas_age_s: float = 0.0
-    origin_ns: int = 0
+    origin_ns: Nanos = 0
     KIND: ClassVar[str] = "Estimate"
 
 
@@ -146,7 +147,7 @@ class Command:
     ship: str
     tau_cmd: Vec3
     tau: Vec3
-    origin_ns: int = 0
+    origin_ns: Nanos = 0
     KIND: ClassVar[str] = "Command"
 
 
@@ -263,7 +264,7 @@ def kind_for_suffix(suffix: str) -> str:
 
 def _field_kind(annotation: str) -> str:
     return {
-        "float": "double", "int": "int64", "str": "string", "bool": "bool",
+        "float": "double", "int": "int64", "str": "string", "bool": "bool", "Nanos": "sfixed64",
         "Vec3": "Dof3", "list[KeySeq]": "KeySeq[]",
     }[annotation]
 
@@ -275,6 +276,7 @@ def _pool() -> Any:
     F = descriptor_pb2.FieldDescriptorProto
     scalar_types = {
         "double": F.TYPE_DOUBLE, "int64": F.TYPE_INT64, "string": F.TYPE_STRING, "bool": F.TYPE_BOOL,
+        "sfixed64": F.TYPE_SFIXED64,
     }
     fdp = descriptor_pb2.FileDescriptorProto(name="shipsync.proto", package=PROTO_PACKAGE, syntax="proto3")
 
@@ -354,29 +356,103 @@ def _encode_pose(p: PoseMsg) -> bytes:
     """``foxglove.PoseInFrame`` by hand: it is on the hot path twice a tick, and the upb message build
     costs ~9 µs; the bytes decode identically (tests compare with :func:`pose_of_values`)."""
     sec = math.floor(p.stamp)
-    ts = b"\x08" + _varint(int(sec)) + b"\x10" + _varint(min(round((p.stamp - sec) * 1e9), 999_999_999))
+    ts = b"\x08" + _int64(int(sec)) + b"\x10" + _nanos(min(round((p.stamp - sec) * 1e9), 999_999_999))
     half = 0.5 * p.yaw
     pose = (_POS(0x0A, 27, 0x09, p.x, 0x11, p.y, 0x19, 0.0)
             + _QUAT(0x12, 36, 0x09, 0.0, 0x11, 0.0, 0x19, math.sin(half), 0x21, math.cos(half)))
     return b"\x0a" + bytes((len(ts),)) + ts + b"\x12\x05world\x1a" + bytes((len(pose),)) + pose
 
 
+def _tag(number: int, wire: int) -> bytes:
+    return _varint(number << 3 | wire)
+
+
+_SMALL = [bytes((i,)) for i in range(128)]
+
+
+def _int64(v: int) -> bytes:
+    if 0 <= v < 128:
+        return _SMALL[v]
+    if 0 < v < 16384:  # seq numbers of a run: two bytes, without the loop
+        return bytes(((v & 0x7F) | 0x80, v >> 7))
+    return _varint(v + (1 << 64) if v < 0 else v)
+
+
+_nanos = cache(_varint)  # the sub-second part of tick stamps takes few distinct values
+
+
+@cache
+def _text(v: str) -> bytes:
+    """Length-prefixed UTF-8; cached, since sources and ship names repeat on every message."""
+    b = v.encode()
+    return _varint(len(b)) + b
+
+
 @cache
 def _encoder(kind: str) -> Any:
-    """A straight-line encoder for one kind, generated from its dataclass fields (no per-field
-    reflection on the hot path; the field names are the contract's own identifiers)."""
-    lines = ["def enc(m):", "    p = cls()"]
-    for f in fields(MESSAGES[kind]):
-        k = _field_kind(str(f.type))
-        if k == "Dof3":
-            lines.append(f"    s = p.{f.name}; s.x, s.y, s.yaw = m.{f.name}")
-        elif k == "KeySeq[]":
-            lines.append(f"    r = p.{f.name}")
-            lines.append(f"    for i in m.{f.name}: r.add(key=i.key, seq=i.seq)")
-        else:
-            lines.append(f"    p.{f.name} = m.{f.name}")
-    lines.append("    return p.SerializeToString()")
-    scope: dict[str, Any] = {"cls": proto_class(kind)}
+    """A straight-line protobuf encoder for one kind, generated from its dataclass fields.
+
+    Doubles, booleans, fixed64 times and the Dof3 sub-messages are packed by one ``struct`` call per run
+    of fixed fields; integers are varints, strings length-delimited; lists of KeySeq (the clock's few
+    messages) go through the protobuf runtime. Every field is written, zeros included (valid proto3, which
+    every parser accepts): about 3× cheaper than building a upb message, the hot cost of a tick; tests
+    check that the protobuf runtime decodes the same values."""
+    fmt: list[str] = []
+    vals: list[str] = []
+    parts: list[str] = []
+    scope: dict[str, Any] = {"_int64": _int64, "_text": _text, "cls": proto_class(kind)}
+
+    def flush() -> None:
+        if fmt:
+            name = f"_P{len(scope)}"
+            scope[name] = struct.Struct("<" + "".join(fmt)).pack
+            parts.append(f"{name}({', '.join(vals)})")
+            fmt.clear()
+            vals.clear()
+
+    def tag(number: int, wire: int, extra: bytes = b"") -> None:
+        t = _tag(number, wire) + extra
+        fmt.append(f"{len(t)}s")
+        name = f"_T{len(scope)}"
+        scope[name] = t
+        vals.append(name)
+
+    specs = [(n, f.name, _field_kind(str(f.type))) for n, f in enumerate(fields(MESSAGES[kind]), start=1)]
+    if any(k == "KeySeq[]" for _, _, k in specs):
+        lines = ["def enc(m):", "    p = cls()"]
+        for _, name, k in specs:
+            if k == "Dof3":
+                lines.append(f"    s = p.{name}; s.x, s.y, s.yaw = m.{name}")
+            elif k == "KeySeq[]":
+                lines.append(f"    r = p.{name}")
+                lines.append(f"    for i in m.{name}: r.add(key=i.key, seq=i.seq)")
+            else:
+                lines.append(f"    p.{name} = m.{name}")
+        lines.append("    return p.SerializeToString()")
+    else:
+        for n, name, k in specs:
+            if k == "double":
+                tag(n, 1)
+                fmt.append("d")
+                vals.append(f"m.{name}")
+            elif k == "sfixed64":
+                tag(n, 1)
+                fmt.append("q")
+                vals.append(f"m.{name}")
+            elif k == "bool":
+                tag(n, 0)
+                fmt.append("?")
+                vals.append(f"m.{name}")
+            elif k == "Dof3":
+                tag(n, 2, bytes((27,)))
+                fmt.append("BdBdBd")
+                vals.append(f"9, m.{name}[0], 17, m.{name}[1], 25, m.{name}[2]")
+            else:
+                tag(n, 0 if k == "int64" else 2)
+                flush()
+                parts.append(f"_int64(m.{name})" if k == "int64" else f"_text(m.{name})")
+        flush()
+        lines = ["def enc(m):", f"    return b''.join(({', '.join(parts)},))"]
     exec("\n".join(lines), scope)  # source built from our own dataclass field names
     return scope["enc"]
 

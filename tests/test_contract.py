@@ -37,7 +37,7 @@ f64 = st.floats(allow_nan=False, allow_infinity=False)
 i64 = st.integers(-(2**63), 2**63 - 1)
 vec3 = st.tuples(f64, f64, f64)
 keyseqs = st.lists(st.builds(KeySeq, st.text(max_size=20), i64), max_size=4)
-BY_TYPE = {"float": f64, "int": i64, "str": st.text(max_size=30), "bool": st.booleans(), "Vec3": vec3,
+BY_TYPE = {"float": f64, "int": i64, "Nanos": i64, "str": st.text(max_size=30), "bool": st.booleans(), "Vec3": vec3,
            "list[KeySeq]": keyseqs}
 
 
@@ -109,8 +109,8 @@ def test_descriptor_set_parses_and_describes_the_message(kind: str) -> None:
 
 
 def _zero(t: str) -> Any:
-    return {"float": 1.5, "int": 7, "str": "x", "bool": True, "Vec3": (1.0, 2.0, 3.0),
-            "list[KeySeq]": [KeySeq("a", 1)]}[t]
+    return {"float": 1.5, "int": 7, "Nanos": 1_797_210_434_847_654_627, "str": "x", "bool": True,
+            "Vec3": (1.0, 2.0, 3.0), "list[KeySeq]": [KeySeq("a", 1)]}[t]
 
 
 def test_kind_for_suffix_on_every_key() -> None:

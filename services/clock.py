@@ -19,6 +19,7 @@ import time
 from typing import Any
 
 from shared.bus import add_bus_arguments, bus_options
+from shared.cliargs import nonneg
 from shared.contract import SERVICES, STEPPED
 from shared.errors import UserError
 from shared.lockstep import Clock, ClockOptions, default_log
@@ -33,14 +34,6 @@ def _names(text: str) -> tuple[str, ...]:
     return names
 
 
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be ≥ 0")
-    return v
 
 
 def _inputs_of(sc: Any, stepped: tuple[str, ...]) -> frozenset[str]:
@@ -99,7 +92,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--clock", choices=CLOCKS, default="lockstep", help="default lockstep")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="sim seconds (default: the scenario's duration_s)")
-    parser.add_argument("--speed", type=_nonneg, default=None, metavar="X",
+    parser.add_argument("--speed", type=nonneg(finite=False), default=None, metavar="X",
                         help="lockstep: at most X sim seconds per wall second (default: as fast as it "
                              "goes); real time: the time scale (default 1)")
     parser.add_argument("--wait-for", type=_names, default=(), metavar="A,B",
@@ -107,11 +100,11 @@ def cli(argv: list[str] | None = None) -> int:
                              f"{', '.join(s for s in SERVICES if s not in STEPPED)})")
     parser.add_argument("--stepped", type=_names, default=STEPPED, metavar="A,B",
                         help="the services that step and acknowledge (default: all seven)")
-    parser.add_argument("--alive-timeout", type=_nonneg, default=60.0, metavar="S",
+    parser.add_argument("--alive-timeout", type=nonneg(finite=False), default=60.0, metavar="S",
                         help="longest wait for everyone to be alive (default 60)")
-    parser.add_argument("--ack-timeout", type=_nonneg, default=30.0, metavar="S",
+    parser.add_argument("--ack-timeout", type=nonneg(finite=False), default=30.0, metavar="S",
                         help="longest wait for one tick's acknowledgements (default 30)")
-    parser.add_argument("--rejoin-timeout", type=_nonneg, default=0.0, metavar="S",
+    parser.add_argument("--rejoin-timeout", type=nonneg(finite=False), default=0.0, metavar="S",
                         help="a stepped service that goes away may rejoin (a restart) within S s; the "
                              "clock waits and puts its tick again (default 0: its loss ends the run)")
     parser.add_argument("--stats", default=None, metavar="FILE",

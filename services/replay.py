@@ -33,37 +33,8 @@ from types import FrameType
 from typing import Any
 
 from shared import mcaplog
+from shared.cliargs import nonneg
 from shared.errors import UserError
-
-
-def _rate(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"rate {text!r}: not a number") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"rate {text!r}: must be a finite number >= 0 (0 = as fast as possible)")
-    return v
-
-
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not a number of seconds") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number of seconds >= 0")
-    return v
-
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not a number") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 0")
-    return v
 
 
 def _regex(text: str) -> re.Pattern[str]:
@@ -77,17 +48,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from shared.bus import add_bus_arguments
 
     parser.add_argument("path", type=Path, metavar="RUN.mcap", help="recording to replay")
-    parser.add_argument("--rate", type=_rate, default=1.0, help="speed factor; 0 = as fast as possible (default 1)")
-    parser.add_argument("--start", type=_seconds, default=None, metavar="S",
+    parser.add_argument("--rate", type=nonneg("a rate", hint=" (0 = as fast as possible)"), default=1.0,
+                        help="speed factor; 0 = as fast as possible (default 1)")
+    parser.add_argument("--start", type=nonneg("a number of seconds"), default=None, metavar="S",
                         help="begin S seconds after the recording's first message (inclusive)")
-    parser.add_argument("--end", type=_seconds, default=None, metavar="S",
+    parser.add_argument("--end", type=nonneg("a number of seconds"), default=None, metavar="S",
                         help="end S seconds after the recording's first message (inclusive)")
     parser.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
     parser.add_argument("--topics", type=_regex, default=None, metavar="REGEX",
                         help="replay only key suffixes matching REGEX (re.search)")
     parser.add_argument("--exclude", type=_regex, default=None, metavar="REGEX",
                         help="leave out key suffixes matching REGEX (re.search)")
-    parser.add_argument("--wait", type=_seconds, default=1.0, metavar="S",
+    parser.add_argument("--wait", type=nonneg("a number of seconds"), default=1.0, metavar="S",
                         help="wait up to S seconds for a subscriber before starting (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     parser.add_argument("--no-keys", action="store_true", help="no keyboard control even on a terminal")
@@ -98,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerun", default=None, metavar="SERVICES",
                         help="regression replay: feed the recorded inputs to fresh SERVICES "
                              "(comma-separated: observer, controller) in lockstep and compare their outputs")
-    parser.add_argument("--tolerance", type=_nonneg, default=None, metavar="X",
+    parser.add_argument("--tolerance", type=nonneg(finite=False), default=None, metavar="X",
                         help="with --rerun: exit 1 when a field differs by more than X or a message is unmatched")
     add_bus_arguments(parser)
     parser.set_defaults(run_id=None)  # a fresh run id unless one is given

@@ -46,6 +46,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from shared.cliargs import nonneg
 from shared.contract import POSE_KIND, ContractError, FaultEvent, ShipState, decode, encode, kind_for_suffix
 from shared.errors import ScenarioError
 
@@ -431,16 +432,6 @@ def _fault_arg(text: str) -> str:
     return text
 
 
-def _time_arg(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (math.isfinite(v) and v >= 0.0):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite time ≥ 0 s")
-    return v
 
 
 def add_fault_arguments(parser: Any) -> None:
@@ -449,7 +440,7 @@ def add_fault_arguments(parser: Any) -> None:
     g.add_argument("--fault", action="append", default=[], type=_fault_arg, metavar="KIND,key=GLOB,...",
                    help="inject a fault into this service's puts (repeatable), e.g. drop,key=meas/*,p=0.3 or "
                         f"delay,key=est,delay_s=0.5,jitter_s=0.1 (kinds: {', '.join(KINDS)})")
-    g.add_argument("--crash-at", type=_time_arg, default=None, metavar="S",
+    g.add_argument("--crash-at", type=nonneg("a number of seconds"), default=None, metavar="S",
                    help="crash (SIGKILL itself) at sim time S, before stepping that tick")
 
 

@@ -8,7 +8,9 @@ Samples wait in zenoh's own FIFO (100k deep; when it is full zenoh pushes back o
 rather than dropping); one thread takes them off, stamps the wall-clock time and writes. The open
 chunk reaches the disk at least every ``--flush-ms`` (default 50 ms), so a killed logger loses at most
 that much (``shipsync recover`` salvages the rest). SIGINT/SIGTERM: stop subscribing, drain the queue,
-write the audit summary and the MCAP footer, exit 0.
+write the audit summary and the MCAP footer, exit 0. The file is finished before the zenoh session is
+closed, and every zenoh teardown step is bounded (3 s), so a teardown that hangs inside zenoh costs at
+most the messages still in flight, never the footer.
 """
 
 from __future__ import annotations
@@ -25,7 +27,18 @@ from types import FrameType
 from typing import Any
 
 from shared import mcaplog
-from shared.bus import HEADER, BusOptions, Writer, add_bus_arguments, bus_options, declare_alive, open_session
+from shared.bus import (
+    HEADER,
+    TEARDOWN_S,
+    BusOptions,
+    Writer,
+    add_bus_arguments,
+    bounded,
+    bus_options,
+    close_bounded,
+    declare_alive,
+    open_session,
+)
 from shared.contract import HEALTH, Health, root
 from shared.errors import UserError
 
@@ -67,35 +80,73 @@ def main(opts: BusOptions, out_dir: Path, *, scenario: Path | None = None, flush
     except OSError as exc:
         raise UserError(f"{path}: cannot write: {exc.strerror or exc}") from None
     status = "clean"
+    rec: _Recorder | None = None
+    session = token = bus = None
     try:
-        with open_session(opts) as session:
-            import zenoh
+        # not a ``with`` block: the file is finished before any zenoh teardown, which is bounded
+        session = open_session(opts)
+        import zenoh
 
-            # A Rust-side FIFO, drained by one Python thread: a Python callback per sample would make
-            # the network thread fight the writer for the GIL (several times slower).
-            sub = session.declare_subscriber(root(opts.run_id) + "/**", zenoh.handlers.FifoChannel(QUEUE))
-            token = declare_alive(session, opts.run_id, SERVICE)
-            bus = Writer(session, opts.run_id)
-            rec = _Recorder(writer, sub.handler, len(root(opts.run_id)) + 1)
-            rec.start()
-            if on_ready is not None:
-                on_ready(path)
-            try:
-                _housekeeping(rec, stopper.event, bus, health_hz, flush_ms / 1000.0)
-            finally:
-                sub.undeclare()  # the recorder drains what is queued, then sees the channel closed
-                rec.join()
-                token.undeclare()
-                bus.close()
-            if rec.error is not None:
-                raise rec.error
-        status = stopper.reason
+        # A Rust-side FIFO, drained by one Python thread: a Python callback per sample would make
+        # the network thread fight the writer for the GIL (several times slower).
+        sub = session.declare_subscriber(root(opts.run_id) + "/**", zenoh.handlers.FifoChannel(QUEUE))
+        token = declare_alive(session, opts.run_id, SERVICE)
+        bus = Writer(session, opts.run_id)
+        rec = _Recorder(writer, sub.handler, len(root(opts.run_id)) + 1)
+        rec.start()
+        if on_ready is not None:
+            on_ready(path)
+        try:
+            _housekeeping(rec, stopper.event, bus, health_hz, flush_ms / 1000.0)
+        finally:
+            drained = _stop_recording(sub, rec)
+        if rec.error is not None:
+            raise rec.error
+        status = stopper.reason if drained else f"{stopper.reason}; {TEARDOWN_NOTE}"
     except BaseException as exc:
         status = f"error {type(exc).__name__}"
         raise
     finally:
-        writer.close(status)
+        if rec is not None:
+            with rec.lock:
+                rec.stopped = True  # a recorder still blocked inside zenoh records nothing more
+                writer.close(status)
+        else:
+            writer.close(status)
+        _teardown(session, token, bus)
     return 0
+
+
+TEARDOWN_NOTE = "zenoh teardown timed out; recorded up to then"
+
+
+def _say(line: str) -> None:
+    print(f"shipsync-logger: {line}", file=sys.stderr, flush=True)
+
+
+def _stop_recording(sub: Any, rec: _Recorder) -> bool:
+    """Stop subscribing and let the recorder drain the queue; True when both finished in time."""
+    ok = bounded(sub.undeclare, TEARDOWN_S, "undeclare")
+    if ok:
+        rec.join(TEARDOWN_S)  # drains what is queued, then sees the channel closed
+    if not ok or rec.is_alive():
+        _say(f"{TEARDOWN_NOTE} (subscriber undeclared: {ok}, queue drained: {not rec.is_alive()})")
+        return False
+    return True
+
+
+def _teardown(session: Any, token: Any, bus: Writer | None) -> None:
+    """Undeclare and close, each step bounded: the file is already finished, so a hang here must not
+    turn a clean stop into a SIGKILL."""
+    steps: list[tuple[str, Callable[[], object]]] = []
+    if token is not None:
+        steps.append(("liveliness token", token.undeclare))
+    if bus is not None:
+        steps.append(("publishers", bus.close))
+    if session is not None:
+        steps.append(("session", session.close))
+    if (hung := close_bounded(steps)) is not None:
+        _say(f"closing the {hung} took over {TEARDOWN_S:g} s; exiting without waiting for it")
 
 
 QUEUE = 100_000  # samples buffered between the network and the writer before zenoh pushes back
@@ -111,6 +162,7 @@ class _Recorder(threading.Thread):
         self.prefix_len = prefix_len
         self.lock = threading.Lock()
         self.error: BaseException | None = None
+        self.stopped = False  # set under ``lock`` once the file is closed
         self._pending: Any = None  # taken off the queue but not yet recorded
 
     def run(self) -> None:
@@ -130,6 +182,8 @@ class _Recorder(threading.Thread):
                     except zenoh.ZError:
                         return  # undeclared and drained
                 with lock:
+                    if self.stopped:
+                        return
                     # take whatever else is already queued under one lock
                     for _ in range(1024):
                         seq = None

@@ -142,6 +142,7 @@ class Child:
     thread: threading.Thread | None = None
     exit_code: int | None = None
     stopping: bool = False
+    killed: bool = False  # did not stop on SIGINT/SIGTERM within its grace: SIGKILLed at shutdown
     restarts: int = 0
     restart_argv: list[str] | None = None  # the argv of a restarted process (without --crash-at)
 
@@ -219,6 +220,7 @@ class Launcher:
         for c in group:
             if c.proc is not None and c.poll() is None:
                 c.stopping = True
+                c.killed = c.killed or sig == signal.SIGKILL
                 with contextlib.suppress(ProcessLookupError):
                     c.proc.send_signal(sig)
         deadline = time.monotonic() + wait_s
@@ -229,7 +231,8 @@ class Launcher:
                 c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             c.poll()
 
-    def shutdown(self) -> None:
+    def shutdown(self) -> list[str]:
+        """Stop every child; returns what went wrong on the way (a listener's failure, a forced kill)."""
         stepped = [c for c in self.children if c.stepped]
         listeners = [c for c in self.children if not c.stepped]
         self.stop_children(stepped, signal.SIGTERM, 3.0)
@@ -244,6 +247,15 @@ class Launcher:
                 c.thread.join(timeout=2.0)
             if c.log is not None:
                 c.log.close()
+        problems = []
+        for c in self.children:
+            if c.killed:
+                hint = "; salvage the log with `shipsync recover`" if c.name == "logger" else ""
+                problems.append(f"{c.name} did not stop when asked and was killed{hint}")
+            elif not c.stepped and c.exit_code not in (0, None):
+                problems.append(f"{c.name} failed on shutdown ({_describe(c.exit_code)}); "
+                                f"see {self.out / 'logs' / (c.name + '.log')}")
+        return problems
 
 
 def _free_port() -> int:
@@ -467,7 +479,9 @@ def run(args: argparse.Namespace) -> int:
             launcher.say(f"stopping ({'signal ' + signal.Signals(stop.signum).name if stop.signum else 'interrupted'})")
             code = 128 + (stop.signum or signal.SIGINT)
         finally:
-            launcher.shutdown()
+            for problem in launcher.shutdown():
+                launcher.say(f"error: {problem}")
+                code = code or 1
             token.undeclare()
             alive.close()
             reader.close()

@@ -31,13 +31,15 @@ follows which services of a run are alive.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
 import struct
+import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -205,6 +207,53 @@ def open_session(opts: BusOptions) -> zenoh.Session:
     except zenoh.ZError as exc:
         where = ", ".join(opts.connect + opts.listen) or opts.config or "defaults"
         raise BusError(f"cannot open the bus ({where}): {exc}") from None
+
+
+def bounded(fn: Callable[[], object], timeout_s: float, what: str) -> bool:
+    """Run ``fn`` (a zenoh teardown call: ``undeclare``, ``close``) on a helper thread, waiting at most
+    ``timeout_s``. True when it returned in time; False (and ``fn`` left running on its daemon
+    thread) when not, so a teardown that hangs inside zenoh never keeps a service from finishing
+    its own work. Exceptions of ``fn`` are raised here."""
+    box: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            fn()
+        except BaseException as exc:  # handed to the caller below
+            box.append(exc)
+
+    t = threading.Thread(target=run, name=f"teardown-{what}", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if box:
+        raise box[0]
+    return not t.is_alive()
+
+
+TEARDOWN_S = 3.0  # longest wait for one zenoh teardown step (undeclare, close)
+
+
+def close_bounded(steps: Iterable[tuple[str, Callable[[], object]]], timeout_s: float = TEARDOWN_S) -> str | None:
+    """Run teardown ``(what, fn)`` steps in order, each :func:`bounded`; returns the ``what`` of the first
+    step that hung (the later ones are skipped), or None. A service calls it after its own output is
+    finished, so a hang inside zenoh costs nothing but the wait."""
+    for what, fn in steps:
+        if not bounded(fn, timeout_s, what):
+            return what
+    return None
+
+
+@contextlib.contextmanager
+def session_scope(opts: BusOptions, *, who: str = "shipsync") -> Iterator[zenoh.Session]:
+    """:func:`open_session` for a ``with`` block whose close is bounded (:data:`TEARDOWN_S`): a close
+    that hangs inside zenoh is left behind with a warning, so the service still exits by itself."""
+    session = open_session(opts)
+    try:
+        yield session
+    finally:
+        if not bounded(session.close, TEARDOWN_S, "session"):
+            print(f"{who}: closing the zenoh session took over {TEARDOWN_S:g} s; exiting without waiting",
+                  file=sys.stderr, flush=True)
 
 
 # --------------------------------------------------------------------------------------------

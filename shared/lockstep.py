@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from shared.bus import AliveWatcher, BusOptions, Reader, Writer, declare_alive, open_session
+from shared.bus import AliveWatcher, BusOptions, Reader, Writer, declare_alive, session_scope
 from shared.contract import ACK, HEALTH, STEPPED, TICK, Health, KeySeq, Tick
 from shared.runtime import LockstepError, StopFlag, percentile, stop_on_signals
 
@@ -186,7 +186,7 @@ class Clock:
     # -- main thread ---------------------------------------------------------------------------
     def run_lockstep(self) -> int:
         o = self.opts
-        with open_session(self.bus) as session:
+        with session_scope(self.bus, who="shipsync-clock") as session:
             self.reader = Reader(session, self.bus.run_id, (ACK.format(service="*"),), handler=self._on_ack)
             self.writer = Writer(session, self.bus.run_id, block=True)
             alive = AliveWatcher(session, self.bus.run_id, on_change=self._on_alive)
@@ -254,7 +254,7 @@ class Clock:
     def run_realtime(self, duration_s: float, speed: float) -> int:
         """Start master for a real-time run: wait for everyone, announce the epoch, stay until the end."""
         o = self.opts
-        with open_session(self.bus) as session:
+        with session_scope(self.bus, who="shipsync-clock") as session:
             writer = Writer(session, self.bus.run_id)
             alive = AliveWatcher(session, self.bus.run_id)
             token = declare_alive(session, self.bus.run_id, "clock")

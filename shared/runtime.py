@@ -49,7 +49,7 @@ from shared.bus import (
     add_bus_arguments,
     bus_options,
     declare_alive,
-    open_session,
+    session_scope,
 )
 from shared.contract import ACK, HEALTH, SHIPS, TICK, Ack, Health, ShipState, Tick
 from shared.errors import UserError
@@ -574,7 +574,7 @@ def run_service(node: Node, bus: BusOptions, opts: LoopOptions, *, stop: StopFla
     tune_process(opts.rt_priority)
     stop = stop if stop is not None else StopFlag()
     loop = ServiceLoop(node, bus, opts, stop, say, validator=validator, wrap_writer=wrap_writer)
-    with open_session(bus) as session:
+    with session_scope(bus, who=f"shipsync-{node.service}") as session:
         loop.attach(session)
         gc.freeze()  # everything built so far is permanent: keeps collections short in the loop
         token = declare_alive(session, bus.run_id, node.service)

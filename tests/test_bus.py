@@ -22,6 +22,7 @@ from shared.bus import (
     Reader,
     Writer,
     add_bus_arguments,
+    bounded,
     bus_options,
     declare_alive,
     open_session,
@@ -275,3 +276,20 @@ def test_header_layout() -> None:
     assert HEADER.size == 24
     assert HEADER.unpack(HEADER.pack(5, -1, 2**62)) == (5, -1, 2**62)
     assert decode("ShipState", encode(state(3))) == state(3)
+
+
+def test_bounded_returns_in_time_and_reports_a_hang() -> None:
+    release = threading.Event()
+    t0 = time.monotonic()
+    assert bounded(lambda: release.wait(30), 0.2, "hang") is False  # gave up, fn still running
+    assert time.monotonic() - t0 < 10.0
+    release.set()
+    assert bounded(lambda: None, 5.0, "quick") is True
+
+
+def test_bounded_raises_what_the_call_raised() -> None:
+    def boom() -> None:
+        raise BusError("teardown failed")
+
+    with pytest.raises(BusError, match="teardown failed"):
+        bounded(boom, 5.0, "boom")

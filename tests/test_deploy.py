@@ -453,9 +453,19 @@ def test_liveliness_tokens_only_for_ones_own_service(router: Router) -> None:
             _wait_until(lambda: len(seen) >= 1, 5, "sensor-main's own token")
             real = ctl.liveliness().declare_token(alive)
             _wait_until(lambda: (alive, "PUT") in seen, 5, "controller's token")
-            replies = {str(r.ok.key_expr) for r in la.liveliness().get(router.key("alive/*"), timeout=2.0)
-                       if r.ok is not None}
-            assert replies == {alive, router.key("alive/sensor-main")}
+            want = {alive, router.key("alive/sensor-main")}
+            replies: set[str] = set()
+
+            def tokens_are_wanted() -> bool:
+                # asked again until the router answers (under load a first query can come back empty);
+                # an admitted impostor token would be in every answer, so this still fails on it
+                replies.clear()
+                replies.update(str(r.ok.key_expr) for r in la.liveliness().get(router.key("alive/*"), timeout=2.0)
+                               if r.ok is not None)
+                return replies == want
+
+            _wait_until(tokens_are_wanted, 10, "the liveliness query's answer")
+            assert replies == want
             real.undeclare()
             # the impostor's token for the same key never counted: the controller is gone
             _wait_until(lambda: (alive, "DELETE") in seen, 5, "controller's token withdrawn")

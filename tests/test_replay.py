@@ -170,9 +170,12 @@ def test_rate_1_reproduces_inter_message_timing(irregular: Path) -> None:
 
 @pytest.mark.timeout(60)
 def test_rate_10_takes_a_tenth_of_the_time(irregular: Path) -> None:
+    """Paced at ten times the recorded speed: never ahead of the schedule (a bug whatever the load), the
+    typical interval a tenth of the recorded one, and no lateness piling up (absolute deadlines)."""
     with mcaplog.open_recording(irregular) as rec:
         span = (rec.end_ns - rec.start_ns) / 1e9
         n = rec.message_count
+        lts = [m.log_time_ns for m in rec.messages()]
     with Sub("shipsync/rp10/**") as sub:
         res = _replay(irregular, sub, "--rate", "10", run_id="rp10")
         sub.wait_count(n, 5)
@@ -180,7 +183,10 @@ def test_rate_10_takes_a_tenth_of_the_time(irregular: Path) -> None:
     got = sorted(sub.got)
     assert len(got) == n
     took = (got[-1][0] - got[0][0]) / 1e9
-    assert took == pytest.approx(span / 10, abs=0.02), (took, span)
+    assert took >= span / 10 - 0.02, (took, span)  # at 11× or faster this fails
+    assert took <= span / 10 + 0.1, (took, span)  # room for a late wake-up or two under load, not for a drift
+    errs = _interval_errors([t for t, *_ in got], lts, 10.0)
+    assert errs[len(errs) // 2] <= 1.0, f"median interval error {errs[len(errs) // 2]:.3f} ms"
     assert json.loads(res.stdout)["speed_x"] == pytest.approx(10, rel=0.1)
 
 

@@ -271,3 +271,37 @@ def test_realtime_measurement_reaches_the_thrusters_within_its_period(realtime_r
     assert plant["latency_n"] >= 150  # one per measurement that reached the thrusters
     assert 0.0 < plant["latency_p50_ms"] < 100.0
     assert realtime_run["bus"]["first_step_s"] is not None
+
+
+@pytest.mark.timeout(60)
+def test_a_listener_that_will_not_stop_is_killed_and_reported(tmp_path: Path) -> None:
+    """A logger that ignores SIGINT and SIGTERM is SIGKILLed at shutdown, and the launcher says so (its
+    file may lack the footer), instead of reporting a clean run."""
+    from services.up import Child, Launcher
+
+    stubborn = ("import signal, time\n"
+                "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                "print('ready', flush=True)\n"
+                "time.sleep(60)\n")
+    launcher = Launcher(args=None, sc=None, run_id="stubborn", out=tmp_path)
+    logger = Child(name="logger", argv=[sys.executable, "-c", stubborn], stepped=False)
+    quitter = Child(name="viewer", argv=[sys.executable, "-c", "import time; time.sleep(60)"], stepped=False)
+    launcher.children = [logger, quitter]
+    for c in launcher.children:
+        launcher.start(c, dict(os.environ))
+        assert c.thread is not None
+        c.thread.start()
+    try:
+        assert logger.proc is not None and logger.proc.stdout is not None
+        problems = launcher.shutdown()
+    finally:
+        for c in launcher.children:
+            if c.proc is not None and c.proc.poll() is None:
+                c.proc.kill()
+                c.proc.wait(5)
+    assert logger.exit_code == -signal.SIGKILL and logger.killed
+    assert quitter.exit_code == -signal.SIGINT and not quitter.killed  # stopped by the first signal
+    assert any(p.startswith("logger did not stop when asked and was killed") and "shipsync recover" in p
+               for p in problems), problems
+    assert any(p.startswith("viewer failed on shutdown") for p in problems), problems

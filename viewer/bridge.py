@@ -33,7 +33,18 @@ from typing import Any
 
 import numpy as np
 
-from shared.bus import BusOptions, Reader, Writer, add_bus_arguments, bus_options, declare_alive, open_session
+from shared.bus import (
+    TEARDOWN_S,
+    BusOptions,
+    Reader,
+    Writer,
+    add_bus_arguments,
+    bounded,
+    bus_options,
+    close_bounded,
+    declare_alive,
+    open_session,
+)
 from shared.contract import HEALTH, SERVICES, Health
 from shared.errors import UserError
 from shared.runtime import StopFlag, exit_with_parent, stop_on_signals
@@ -161,32 +172,42 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
             raise UserError(f"--viewer {opts.viewer}: {exc}") from None
     stopper = stop if stop is not None else StopFlag()
     bridge = Bridge(rec, station)
+    session = reader = writer = token = None
     try:
-        with open_session(bus) as session:
-            reader = Reader(session, bus.run_id, SUBSCRIBED)
-            stopper.events = reader.events
-            writer = Writer(session, bus.run_id)
-            token = declare_alive(session, bus.run_id, SERVICE)
-            if on_ready is not None:
-                on_ready(sink)
-            try:
-                _loop(bridge, reader, writer, stopper, opts)
-            finally:
-                reader.close()
-                # what arrived before the subscriptions went away is still shown
-                while batch := _drain(reader, 1 << 16):
-                    bridge.process(batch)
-                token.undeclare()
-                writer.close()
+        # not a ``with`` block: the recording is finished before any zenoh teardown, which is bounded
+        session = open_session(bus)
+        reader = Reader(session, bus.run_id, SUBSCRIBED)
+        stopper.events = reader.events
+        writer = Writer(session, bus.run_id)
+        token = declare_alive(session, bus.run_id, SERVICE)
+        if on_ready is not None:
+            on_ready(sink)
+        try:
+            _loop(bridge, reader, writer, stopper, opts)
+        finally:
+            # what arrived before the subscriptions went away is still shown
+            if not bounded(reader.close, TEARDOWN_S, "subscribers"):
+                _say(f"undeclaring the subscribers took over {TEARDOWN_S:g} s; showing what arrived")
+            while batch := _drain(reader, 1 << 16):
+                bridge.process(batch)
     finally:
         if rec is not None:
             # bounded: a viewer that stopped reading must not keep the bridge from exiting
             try:
                 rec.flush(timeout_sec=10.0)
             except RuntimeError as exc:
-                print(f"shipsync-viewer: warning: not everything reached the viewer: {exc}", file=sys.stderr)
+                _say(f"warning: not everything reached the viewer: {exc}")
             rec.disconnect()
         sink.close()
+        steps: list[tuple[str, Callable[[], object]]] = []
+        if token is not None:
+            steps.append(("liveliness token", token.undeclare))
+        if writer is not None:
+            steps.append(("publishers", writer.close))
+        if session is not None:
+            steps.append(("session", session.close))
+        if (hung := close_bounded(steps)) is not None:
+            _say(f"closing the {hung} took over {TEARDOWN_S:g} s; exiting without waiting for it")
     return 0
 
 
@@ -290,3 +311,7 @@ def cli(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(cli())
+
+
+def _say(line: str) -> None:
+    print(f"shipsync-viewer: {line}", file=sys.stderr, flush=True)

@@ -13,10 +13,11 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from shared.contract import ModeKind, encode, kind_for_suffix
+from shared.contract import ModeKind, encoder_for, kind_for_suffix
 from shared.errors import UserError
 from shared.metrics import MetricsAccumulator
 from shared.nodes import build_nodes
@@ -53,7 +54,7 @@ def simulate(sc: Scenario, out: Path | None, *, mcap: bool = True, progress: Any
     inbox: dict[str, Any] = {}
     steps = sc.steps
     every = max(1, steps // 100)
-    kinds: dict[str, str] = {}
+    puts: dict[str, Callable[[Any], None]] = {}  # per key: its MCAP writer, made on its first message
     t0 = time.perf_counter()
     try:
         for k in range(steps + 1):
@@ -63,10 +64,14 @@ def simulate(sc: Scenario, out: Path | None, *, mcap: bool = True, progress: Any
             for suffix, msg in out_msgs:
                 inbox[suffix] = msg
                 if writer is not None:
-                    kind = kinds.get(suffix) or kinds.setdefault(suffix, kind_for_suffix(suffix))
-                    ns = round(msg.stamp * 1e9)
-                    writer.write(suffix, kind, encode(msg), log_time_ns=ns, publish_time_ns=ns,
-                                 sequence=getattr(msg, "seq", None))
+                    put = puts.get(suffix)
+                    if put is None:
+                        kind = kind_for_suffix(suffix)
+                        put = puts[suffix] = writer.message_writer(suffix, kind, encoder_for(kind),
+                                                                   numbered=hasattr(msg, "seq"))
+                    put(msg)
+            if writer is not None:
+                writer.tick()
             acc.add(k, inbox["state/main"], inbox["state/supply"])
             est = inbox.get("est")
             if est is not None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from functools import cache
@@ -462,6 +463,11 @@ def encode(msg: Any) -> bytes:
     if msg.KIND == POSE_KIND:
         return _encode_pose(msg)
     return _encoder(msg.KIND)(msg)
+
+
+def encoder_for(kind: str) -> Callable[[Any], bytes]:
+    """The function :func:`encode` calls for messages of ``kind`` (a hot loop keeps it per key)."""
+    return _encode_pose if kind == POSE_KIND else _encoder(kind)
 
 
 def decode(kind: str, payload: bytes) -> Any:

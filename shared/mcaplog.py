@@ -341,7 +341,8 @@ class McapSink:
         self.message_count = 0
         self.start_time: int | None = None
         self.end_time = 0
-        self._reset_chunk()
+        self._buf = bytearray()  # the open chunk's records
+        self._index: dict[int, list[int]] = {}  # per channel: log_time, offset, log_time, offset, …
         self._last_cut = time.monotonic()
         from mcap.records import Header
 
@@ -355,10 +356,10 @@ class McapSink:
         self._pos += len(b)
 
     def _reset_chunk(self) -> None:
-        self._buf = bytearray()
-        self._index: dict[int, list[int]] = {}
-        self._cstart = 1 << 64
-        self._cend = 0
+        # cleared in place, never replaced: appenders (see :meth:`appender`) hold on to them
+        self._buf.clear()
+        for flat in self._index.values():
+            flat.clear()
 
     # -- records ------------------------------------------------------------------------------
     def add_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -381,6 +382,7 @@ class McapSink:
                       metadata=dict(metadata or {}))
         self._channels.append(rec)
         self._channel_counts[cid] = 0
+        self._index[cid] = []
         self._write(_record(rec))
         return cid
 
@@ -389,18 +391,31 @@ class McapSink:
         buf = self._buf
         idx = self._index.get(channel_id)
         if idx is None:
-            idx = self._index[channel_id] = []
+            raise ValueError(f"channel {channel_id}: not added to this file")
         idx.append(log_time)
         idx.append(len(buf))
         buf += _MSG.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time,
                          publish_time)
         buf += data
-        if log_time < self._cstart:
-            self._cstart = log_time
-        if log_time > self._cend:
-            self._cend = log_time
         if len(buf) >= self._chunk_bytes or time.monotonic() - self._last_cut >= self._flush_interval:
             self.flush()
+
+    def appender(self, channel_id: int) -> Callable[[int, int, int, bytes], None]:
+        """A fast :meth:`add_message` for one channel, ``add(log_time, publish_time, sequence, data)``:
+        it cuts the chunk on size only, so its user calls :meth:`tick` now and then (once per loop
+        iteration) to keep the flush-interval promise."""
+        buf, idx = self._buf, self._index[channel_id]
+        pack, limit, flush = _MSG.pack, self._chunk_bytes, self.flush
+        extend_idx, extend = idx.extend, buf.extend
+
+        def add(log_time: int, publish_time: int, sequence: int, data: bytes) -> None:
+            extend_idx((log_time, len(buf)))
+            extend(pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time, publish_time))
+            extend(data)
+            if len(buf) >= limit:
+                flush()
+
+        return add
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         from mcap.records import Metadata, MetadataIndex
@@ -426,16 +441,19 @@ class McapSink:
 
     # -- chunks -------------------------------------------------------------------------------
     def _cut_chunk(self) -> None:
-        if not self._index:
+        if not self._buf:
             return
         from mcap.records import ChunkIndex
 
+        used = [(cid, flat) for cid, flat in sorted(self._index.items()) if flat]
+        cstart = min(min(flat[0::2]) for _, flat in used)
+        cend = max(max(flat[0::2]) for _, flat in used)
         raw = bytes(self._buf)
         body = self._compress(raw)
         cname = self._compression.encode()
         length = 8 + 8 + 8 + 4 + 4 + len(cname) + 8 + len(body)
         start = self._pos
-        self._write(_CHUNK_HEAD.pack(OP_CHUNK, length, self._cstart, self._cend, len(raw),
+        self._write(_CHUNK_HEAD.pack(OP_CHUNK, length, cstart, cend, len(raw),
                                      zlib.crc32(raw))
                     + struct.pack("<I", len(cname)) + cname + struct.pack("<Q", len(body)))
         self._write(body)
@@ -444,8 +462,7 @@ class McapSink:
         offsets: dict[int, int] = {}
         parts: list[bytes] = []
         pos = index_start
-        for cid in sorted(self._index):
-            flat = self._index[cid]
+        for cid, flat in used:
             n = len(flat)
             rec = _REC.pack(OP_MESSAGE_INDEX, 2 + 4 + 8 * n) + struct.pack("<HI", cid, 8 * n) \
                 + struct.pack(f"<{n}Q", *flat)
@@ -456,13 +473,13 @@ class McapSink:
             self.message_count += n // 2
         self._write(b"".join(parts))
         self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._cstart, message_end_time=self._cend, chunk_start_offset=start,
+            message_start_time=cstart, message_end_time=cend, chunk_start_offset=start,
             chunk_length=chunk_length, message_index_offsets=offsets,
             message_index_length=self._pos - index_start, compression=self._compression,
             compressed_size=len(body), uncompressed_size=len(raw)))
-        if self.start_time is None or self._cstart < self.start_time:
-            self.start_time = self._cstart
-        self.end_time = max(self.end_time, self._cend)
+        if self.start_time is None or cstart < self.start_time:
+            self.start_time = cstart
+        self.end_time = max(self.end_time, cend)
         self._reset_chunk()
 
     def flush(self) -> None:
@@ -473,7 +490,7 @@ class McapSink:
 
     def tick(self) -> None:
         """Call when idle: cuts the open chunk once the flush interval has passed."""
-        if self._index and time.monotonic() - self._last_cut >= self._flush_interval:
+        if self._buf and time.monotonic() - self._last_cut >= self._flush_interval:
             self.flush()
 
     @property
@@ -586,7 +603,6 @@ class RunWriter:
         self.run_id = run_id
         self.root = contract.root(run_id) + "/"
         self.path = Path(path)
-        self.received = 0
         self.undecodable = 0
         self.unknown_keys = 0
         self.last_stamp_ns = 0
@@ -646,8 +662,34 @@ class RunWriter:
             ch.audit.add(sequence)
         else:
             ch.audit.count += 1
-        self.received += 1
         self._sink.add_message(ch.cid, log_time_ns, publish_time_ns, sequence, data)
+
+    def message_writer(self, suffix: str, kind: str, encode: Callable[[Any], bytes], *,
+                       numbered: bool) -> Callable[[Any], None]:
+        """:meth:`write` for one channel as a closure ``put(msg)``: ``encode(msg)`` recorded with log time =
+        publish time = ``msg.stamp`` and sequence ``msg.seq`` (``shipsync sim``'s hot loop).
+        ``numbered=False``: the messages have no seq of their own and are numbered 1, 2, …
+        Call :meth:`tick` once per loop iteration: the closure cuts chunks on size only."""
+        ch = self._channels.get(suffix) or self._channel(suffix, kind)
+        add, audit = self._sink.appender(ch.cid), ch.audit.add
+
+        if numbered:
+            def put(msg: Any) -> None:
+                ns, seq = round(msg.stamp * 1e9), msg.seq
+                audit(seq)
+                add(ns, ns, seq, encode(msg))
+        else:
+            def put(msg: Any) -> None:
+                ns = round(msg.stamp * 1e9)
+                ch.auto_seq += 1
+                audit(ch.auto_seq)
+                add(ns, ns, ch.auto_seq, encode(msg))
+        return put
+
+    @property
+    def received(self) -> int:
+        """Messages written so far (every one is counted once by its channel's audit)."""
+        return sum(c.audit.count for c in self._channels.values())
 
     def record(self, suffix: str, data: bytes, log_time_ns: int, seq: int | None = None) -> None:
         """Append a bus sample as received (the logger): kind from the key, stamp from the payload.
@@ -660,7 +702,6 @@ class RunWriter:
         if log_time_ns < self._last_log_time:
             log_time_ns = self._last_log_time
         self._last_log_time = log_time_ns
-        self.received += 1
         stamp_ns: int | None = 0
         kind = ch.kind
         if kind:

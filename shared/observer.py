@@ -21,6 +21,7 @@ Without fresh measurements (``correct=False``) the observer predicts: L_1 = L_2 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from shared.control import Gains
@@ -45,6 +46,7 @@ class SyncObserver:
         self.vessel, self.g = vessel, gains
         self.x = ObserverState()
         self.eta_m_ddot_hat: Vec3 = ZERO
+        self._rhs = fused_rhs(vessel, gains)  # :meth:`_f` in one call (same bits)
 
     def reset(self, seed: int = 0) -> None:
         self.x = ObserverState()
@@ -56,6 +58,7 @@ class SyncObserver:
 
     def _f(self, c: float, s: float, eta_s: Vec3, e: Vec3, x: tuple[Vec3, Vec3, Vec3, Vec3],
            correct: bool) -> tuple[Vec3, Vec3, Vec3, Vec3]:
+        """(7)–(10), the readable form: :meth:`update` runs :func:`fused_rhs`, the same bits."""
         ve, g = self.vessel, self.g
         eh, edh, ph, pdh = x
         Kp, Kd = g.Kp, g.Kd
@@ -83,15 +86,17 @@ class SyncObserver:
         """Advance the observer by dt with η_s and e held; returns the new state."""
         c, s = math.cos(eta_s[2]), math.sin(eta_s[2])
         x0 = (self.x.e_hat, self.x.e_dot_hat, self.x.eta_s_hat, self.x.eta_s_dot_hat)
-        f, h = self._f, 0.5 * dt
+        f, h = self._rhs, 0.5 * dt
         k1 = f(c, s, eta_s, e, x0, correct)
         k2 = f(c, s, eta_s, e, _add4(x0, h, k1), correct)
         k3 = f(c, s, eta_s, e, _add4(x0, h, k2), correct)
         k4 = f(c, s, eta_s, e, _add4(x0, dt, k3), correct)
         w = dt / 6.0
-        new = [rk4_update(x0[i], w, k1[i], k2[i], k3[i], k4[i]) for i in range(4)]
         before = self.eta_m_dot_hat
-        self.x = ObserverState(*new)
+        self.x = ObserverState(rk4_update(x0[0], w, k1[0], k2[0], k3[0], k4[0]),
+                               rk4_update(x0[1], w, k1[1], k2[1], k3[1], k4[1]),
+                               rk4_update(x0[2], w, k1[2], k2[2], k3[2], k4[2]),
+                               rk4_update(x0[3], w, k1[3], k2[3], k3[3], k4[3]))
         # (11) is d/dt(η̂̇_s − ê̇); its RK4 increment over the step is exact for the held measurement.
         # Evaluating (11) pointwise at the step's end instead biases it by about L2·V·dt/2 when the
         # ships move (the held fix falls behind within the step), which shows as a steady lag.
@@ -126,6 +131,61 @@ class SyncObserver:
         x = self.x
         return (x.eta_s_dot_hat[0] - x.e_dot_hat[0], x.eta_s_dot_hat[1] - x.e_dot_hat[1],
                 x.eta_s_dot_hat[2] - x.e_dot_hat[2])
+
+
+State4 = tuple[Vec3, Vec3, Vec3, Vec3]
+
+
+def fused_rhs(vessel: Vessel, gains: Gains) -> Callable[[float, float, Vec3, Vec3, State4, bool], State4]:
+    """(7)–(10) as one closure ``f(c, s, eta_s, e, x, correct)``: the operations of
+    :meth:`SyncObserver._f` (``C_eta_mul``, three ``eta_mul``) in the same order, so the same bits,
+    inlined with the matrix entries and gains bound once. The observer evaluates it four times a step."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = vessel.A
+    d0, d1, d2, d3, d4, d5, d6, d7, d8 = vessel.D
+    i0, i1, i2, i3, i4, i5, i6, i7, i8 = vessel.Minv
+    kp0, kp1, kp2 = gains.Kp
+    kd0, kd1, kd2 = gains.Kd
+    L1, L2 = gains.L1, gains.L2
+
+    def f(c: float, s: float, eta_s: Vec3, e: Vec3, x: State4, correct: bool) -> State4:
+        eh, edh, ph, pdh = x
+        if correct:
+            et0, et1, et2 = e[0] - eh[0], e[1] - eh[1], wrap(e[2] - eh[2])
+            pt0, pt1, pt2 = eta_s[0] - ph[0], eta_s[1] - ph[1], wrap(eta_s[2] - ph[2])
+            l10, l11, l12 = L1
+            l20, l21, l22 = L2
+        else:
+            et0 = et1 = et2 = pt0 = pt1 = pt2 = 0.0
+            l10 = l11 = l12 = l20 = l21 = l22 = 0.0
+        p0, p1, p2 = pdh
+        q0, q1, q2 = edh
+        # C_eta(ψ, η̂̇_s) ê̇ (Christoffel form) and D_eta ê̇, both from the body-frame ê̇
+        xb0, xb1 = c * p0 + s * p1, -s * p0 + c * p1
+        yb0, yb1 = c * q0 + s * q1, -s * q0 + c * q1
+        ax0, ax1, ax2 = a0 * xb0 + a1 * xb1 + a2 * p2, a3 * xb0 + a4 * xb1 + a5 * p2, a6 * xb0 + a7 * xb1 + a8 * p2
+        ay0, ay1, ay2 = a0 * yb0 + a1 * yb1 + a2 * q2, a3 * yb0 + a4 * yb1 + a5 * q2, a6 * yb0 + a7 * yb1 + a8 * q2
+        b0 = 0.5 * (ay0 * p2 + ax0 * q2)
+        b1 = 0.5 * (ay1 * p2 + ax1 * q2)
+        b2 = 0.5 * (ay2 * p2 + ax2 * q2 - (ax0 * yb0 + ax1 * yb1 + ax2 * q2))
+        y0, y1, y2 = d0 * yb0 + d1 * yb1 + d2 * q2, d3 * yb0 + d4 * yb1 + d5 * q2, d6 * yb0 + d7 * yb1 + d8 * q2
+        Q0 = c * b0 - s * b1 + (c * y0 - s * y1) + kd0 * q0
+        Q1 = s * b0 + c * b1 + (s * y0 + c * y1) + kd1 * q1
+        Q2 = b2 + y2 + kd2 * q2
+        # M_eta⁻¹ [Q + K_p ê] and M_eta⁻¹ [Q + K_p e]
+        u0, u1, u2 = Q0 + kp0 * eh[0], Q1 + kp1 * eh[1], Q2 + kp2 * eh[2]
+        ub0, ub1 = c * u0 + s * u1, -s * u0 + c * u1
+        z0, z1, z2 = i0 * ub0 + i1 * ub1 + i2 * u2, i3 * ub0 + i4 * ub1 + i5 * u2, i6 * ub0 + i7 * ub1 + i8 * u2
+        w0, w1, w2 = Q0 + kp0 * e[0], Q1 + kp1 * e[1], Q2 + kp2 * e[2]
+        wb0, wb1 = c * w0 + s * w1, -s * w0 + c * w1
+        v0, v1, v2 = i0 * wb0 + i1 * wb1 + i2 * w2, i3 * wb0 + i4 * wb1 + i5 * w2, i6 * wb0 + i7 * wb1 + i8 * w2
+        return (
+            (q0 + l10 * et0, q1 + l11 * et1, q2 + l12 * et2),  # (7)
+            (-(c * z0 - s * z1) + l20 * et0, -(s * z0 + c * z1) + l21 * et1, -z2 + l22 * et2),  # (8)
+            (p0 + l10 * pt0, p1 + l11 * pt1, p2 + l12 * pt2),  # (9)
+            (-(c * v0 - s * v1) + l20 * pt0, -(s * v0 + c * v1) + l21 * pt1, -v2 + l22 * pt2),  # (10)
+        )
+
+    return f
 
 
 def _add4(x: tuple[Vec3, Vec3, Vec3, Vec3], h: float,

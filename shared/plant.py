@@ -22,10 +22,13 @@ ZERO: Vec3 = (0.0, 0.0, 0.0)
 
 def saturate(tau: Vec3, limits: Vec3) -> Vec3:
     """Thrust saturation per degree of freedom, :math:`|\\tau_i| \\le \\tau_{i,max}`."""
+    # comparisons rather than min(max(...)): the same values (NaN passes through either way), fewer calls
+    t0, t1, t2 = tau
+    l0, l1, l2 = limits
     return (
-        min(max(tau[0], -limits[0]), limits[0]),
-        min(max(tau[1], -limits[1]), limits[1]),
-        min(max(tau[2], -limits[2]), limits[2]),
+        l0 if t0 > l0 else -l0 if t0 < -l0 else t0,
+        l1 if t1 > l1 else -l1 if t1 < -l1 else t1,
+        l2 if t2 > l2 else -l2 if t2 < -l2 else t2,
     )
 
 
@@ -67,6 +70,7 @@ class Plant:
         self.current = current  # earth-fixed (vx, vy, 0) [m/s]
         self.bias = bias
         self.want_nu_dot = want_nu_dot  # one more model evaluation per step; only law (2) needs it
+        self._rhs = vessel.body_rhs(current)  # :meth:`deriv` fused into one call (same bits)
         self.eta, self.nu = eta0, nu0
         self.tau: Vec3 = ZERO
         self.tau_env: Vec3 = ZERO
@@ -81,7 +85,8 @@ class Plant:
         return self.eta, self.nu
 
     def deriv(self, eta: Vec3, nu: Vec3, tau: Vec3) -> tuple[Vec3, Vec3]:
-        """(1) in the body frame with relative velocity: returns (η̇, ν̇)."""
+        """(1) in the body frame with relative velocity: returns (η̇, ν̇). :meth:`step` uses the fused
+        :meth:`Vessel.body_rhs`, which computes the same bits with fewer calls."""
         c, s = math.cos(eta[2]), math.sin(eta[2])
         vc = self.current
         if vc[0] or vc[1]:
@@ -101,23 +106,29 @@ class Plant:
         else:
             env = ZERO
         total = (tau[0] + env[0], tau[1] + env[1], tau[2] + env[2])
-        eta, nu, f, h = self.eta, self.nu, self.deriv, 0.5 * dt
+        eta, nu, f, h = self.eta, self.nu, self._rhs, 0.5 * dt
+        e0, e1, e2 = eta
+        n0, n1, n2 = nu
+        # classical RK4, the stages written out (the arithmetic of rk4_update): this is the hot loop
         k1e, k1n = f(eta, nu, total)
-        k2e, k2n = f(_axpy(eta, h, k1e), _axpy(nu, h, k1n), total)
-        k3e, k3n = f(_axpy(eta, h, k2e), _axpy(nu, h, k2n), total)
-        k4e, k4n = f(_axpy(eta, dt, k3e), _axpy(nu, dt, k3n), total)
+        k2e, k2n = f((e0 + h * k1e[0], e1 + h * k1e[1], e2 + h * k1e[2]),
+                     (n0 + h * k1n[0], n1 + h * k1n[1], n2 + h * k1n[2]), total)
+        k3e, k3n = f((e0 + h * k2e[0], e1 + h * k2e[1], e2 + h * k2e[2]),
+                     (n0 + h * k2n[0], n1 + h * k2n[1], n2 + h * k2n[2]), total)
+        k4e, k4n = f((e0 + dt * k3e[0], e1 + dt * k3e[1], e2 + dt * k3e[2]),
+                     (n0 + dt * k3n[0], n1 + dt * k3n[1], n2 + dt * k3n[2]), total)
         w = dt / 6.0
-        self.eta = rk4_update(eta, w, k1e, k2e, k3e, k4e)
-        self.nu = rk4_update(nu, w, k1n, k2n, k3n, k4n)
+        self.eta = (e0 + w * (k1e[0] + 2.0 * k2e[0] + 2.0 * k3e[0] + k4e[0]),
+                    e1 + w * (k1e[1] + 2.0 * k2e[1] + 2.0 * k3e[1] + k4e[1]),
+                    e2 + w * (k1e[2] + 2.0 * k2e[2] + 2.0 * k3e[2] + k4e[2]))
+        self.nu = (n0 + w * (k1n[0] + 2.0 * k2n[0] + 2.0 * k3n[0] + k4n[0]),
+                   n1 + w * (k1n[1] + 2.0 * k2n[1] + 2.0 * k3n[1] + k4n[1]),
+                   n2 + w * (k1n[2] + 2.0 * k2n[2] + 2.0 * k3n[2] + k4n[2]))
         self.tau, self.tau_env = tau, env
         if self.want_nu_dot:
             self.nu_dot = f(self.eta, self.nu, total)[1]
         self.t += dt
         return self.eta, self.nu
-
-
-def _axpy(x: Vec3, a: float, y: Vec3) -> Vec3:
-    return (x[0] + a * y[0], x[1] + a * y[1], x[2] + a * y[2])
 
 
 def rk4_update(x: Vec3, w: float, k1: Vec3, k2: Vec3, k3: Vec3, k4: Vec3) -> Vec3:

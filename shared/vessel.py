@@ -20,10 +20,13 @@ SI units and radians throughout.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]  # row-major
@@ -55,12 +58,10 @@ MSS = VesselParams(
 )
 PRESETS: dict[str, VesselParams] = {v.name: v for v in (PAPER, MSS)}
 
-S = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-E3 = np.array([0.0, 0.0, 1.0])
-
-
 def J(psi: float) -> np.ndarray:
     """Rotation body → earth, :math:`\\dot\\eta = J(\\psi)\\nu`."""
+    import numpy as np
+
     c, s = math.cos(psi), math.sin(psi)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -73,29 +74,67 @@ def wrap(a: float) -> float:
     return a - math.pi
 
 
-def bis_to_si(p: VesselParams) -> tuple[np.ndarray, np.ndarray]:
-    """(M, D) in SI from bis: :math:`M = m T^{-1} M'' T^{-1}`, :math:`D = m\\sqrt{g/L}\\,T^{-1} D'' T^{-1}`,
-    :math:`T^{-1} = \\mathrm{diag}(1, 1, L)`."""
-    Ti = np.diag([1.0, 1.0, p.L])
-    M = p.m * Ti @ np.array(p.M_bis) @ Ti
-    D = p.m * math.sqrt(p.g / p.L) * Ti @ np.array(p.D_bis) @ Ti
-    return M, D
+def bis_to_si(p: VesselParams) -> tuple[Mat3, Mat3]:
+    """(M, D) in SI from bis, row-major: :math:`M = m T^{-1} M'' T^{-1}`,
+    :math:`D = m\\sqrt{g/L}\\,T^{-1} D'' T^{-1}`, :math:`T^{-1} = \\mathrm{diag}(1, 1, L)`.
+
+    Plain floats (a diagonal scaling needs no matrix library, and services then never import numpy:
+    it is most of a service's start-up)."""
+    ti = (1.0, 1.0, p.L)
+    d = p.m * math.sqrt(p.g / p.L)
+    M = tuple(p.m * ti[i] * p.M_bis[i][j] * ti[j] for i in range(3) for j in range(3))
+    D = tuple(d * ti[i] * p.D_bis[i][j] * ti[j] for i in range(3) for j in range(3))
+    return M, D  # type: ignore[return-value]
 
 
-def _t9(a: np.ndarray) -> Mat3:
-    return tuple(float(x) for x in a.reshape(9))  # type: ignore[return-value]
+def inv3(a: Mat3) -> Mat3:
+    """Inverse of a row-major 3×3 matrix by cofactors (raises ``ZeroDivisionError`` when singular)."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    c0, c1, c2 = a4 * a8 - a5 * a7, a5 * a6 - a3 * a8, a3 * a7 - a4 * a6
+    det = a0 * c0 + a1 * c1 + a2 * c2
+    if det == 0.0:
+        raise ZeroDivisionError("singular 3×3 matrix")
+    r = 1.0 / det
+    return (c0 * r, (a2 * a7 - a1 * a8) * r, (a1 * a5 - a2 * a4) * r,
+            c1 * r, (a0 * a8 - a2 * a6) * r, (a2 * a3 - a0 * a5) * r,
+            c2 * r, (a1 * a6 - a0 * a7) * r, (a0 * a4 - a1 * a3) * r)
+
+
+def _np3(a: Mat3) -> np.ndarray:
+    import numpy as np
+
+    return np.array(a, dtype=float).reshape(3, 3)
 
 
 class Vessel:
-    """SI model of one vessel with matrix forms (tests) and closed-form kernels (hot path)."""
+    """SI model of one vessel with closed-form kernels on 3-tuples (the hot path) and numpy matrix
+    forms (``*_np``, for tests and cross-checks; numpy is imported only when one is used)."""
 
     def __init__(self, params: VesselParams = PAPER) -> None:
         self.params = params
-        M, D = bis_to_si(params)
-        self.M_np, self.D_np = M, D
-        self.Minv_np = np.linalg.inv(M)
-        self.A_np = S @ M - M @ S  # ∂M_η/∂ψ = J A Jᵀ
-        self.M, self.D, self.Minv, self.A = _t9(M), _t9(D), _t9(self.Minv_np), _t9(self.A_np)
+        self.M, self.D = bis_to_si(params)
+        self.Minv = inv3(self.M)
+        m = self.M
+        # A = S M − M S with S = [[0,−1,0],[1,0,0],[0,0,0]]: ∂M_η/∂ψ = J A Jᵀ
+        self.A: Mat3 = (-m[3] - m[1], -m[4] + m[0], -m[5],
+                        m[0] - m[4], m[1] + m[3], m[2],
+                        -m[7], m[6], 0.0)
+
+    @cached_property
+    def M_np(self) -> np.ndarray:
+        return _np3(self.M)
+
+    @cached_property
+    def D_np(self) -> np.ndarray:
+        return _np3(self.D)
+
+    @cached_property
+    def Minv_np(self) -> np.ndarray:
+        return _np3(self.Minv)
+
+    @cached_property
+    def A_np(self) -> np.ndarray:
+        return _np3(self.A)
 
     @cached_property
     def Md(self) -> Vec3:
@@ -105,6 +144,8 @@ class Vessel:
     # ---------------------------------------------------------------- matrix forms (numpy)
     def C_np(self, nu: np.ndarray) -> np.ndarray:
         """Body-frame Coriolis–centripetal matrix incl. added mass, skew-symmetric."""
+        import numpy as np
+
         M = self.M_np
         u, v, r = nu
         a = M[1, 1] * v + M[1, 2] * r
@@ -125,12 +166,18 @@ class Vessel:
 
     def C_eta_np(self, psi: float, x: np.ndarray) -> np.ndarray:
         """Christoffel form :math:`C_\\eta(\\psi,x) = \\tfrac12[M' x_3 + (M'x)e_3^T - e_3(M'x)^T]`."""
+        import numpy as np
+
+        e3 = np.array([0.0, 0.0, 1.0])
         Mp = self.dM_eta_np(psi)
         Mpx = Mp @ x
-        return 0.5 * (Mp * x[2] + np.outer(Mpx, E3) - np.outer(E3, Mpx))
+        return 0.5 * (Mp * x[2] + np.outer(Mpx, e3) - np.outer(e3, Mpx))
 
     def C_eta_fossen_np(self, psi: float, eta_dot: np.ndarray) -> np.ndarray:
         """Fossen's form :math:`J(C(\\nu) - M S(r))J^T`: same vector, does not satisfy (18)."""
+        import numpy as np
+
+        S = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
         j = J(psi)
         nu = j.T @ eta_dot
         return j @ (self.C_np(nu) - self.M_np @ S * nu[2]) @ j.T
@@ -174,6 +221,40 @@ class Vessel:
         b1 = 0.5 * (ay[1] * x3 + ax[1] * y3)
         b2 = 0.5 * (ay[2] * x3 + ax[2] * y3 - (ax[0] * yb[0] + ax[1] * yb[1] + ax[2] * yb[2]))
         return (c * b0 - s * b1, s * b0 + c * b1, b2)
+
+
+    # ---------------------------------------------------------------- fused kernels (one call each)
+    def body_rhs(self, current: Vec3 = (0.0, 0.0, 0.0)) -> Callable[[Vec3, Vec3, Vec3], tuple[Vec3, Vec3]]:
+        """(1) with relative velocity as one closure ``f(eta, nu, tau) -> (eta_dot, nu_dot)``:
+
+        .. math:: \\nu_r = \\nu - J^T(\\psi) v_c,\\quad \\dot\\eta = J(\\psi)\\nu,\\quad
+           \\dot\\nu = M^{-1}(\\tau - C(\\nu_r)\\nu_r - D\\nu_r)
+
+        The operations of :func:`rot`, :func:`rot_t` and :meth:`nu_dot` in the same order (so the same
+        bits), inlined with the matrix entries bound once: a plant evaluates it four times a step."""
+        m0, m4, m5 = self.M[0], self.M[4], self.M[5]  # all that C(ν) needs
+        d0, d1, d2, d3, d4, d5, d6, d7, d8 = self.D
+        i0, i1, i2, i3, i4, i5, i6, i7, i8 = self.Minv
+        vx, vy = current[0], current[1]
+        moving = bool(vx or vy)
+        cos, sin = math.cos, math.sin
+
+        def f(eta: Vec3, nu: Vec3, tau: Vec3) -> tuple[Vec3, Vec3]:
+            c, s = cos(eta[2]), sin(eta[2])
+            n0, n1, r = nu
+            if moving:
+                u, v = n0 - (c * vx + s * vy), n1 - (-s * vx + c * vy)
+            else:
+                u, v = n0, n1
+            a = m4 * v + m5 * r
+            b = m0 * u
+            f0 = tau[0] - -a * r - (d0 * u + d1 * v + d2 * r)
+            f1 = tau[1] - b * r - (d3 * u + d4 * v + d5 * r)
+            f2 = tau[2] - (a * u - b * v) - (d6 * u + d7 * v + d8 * r)
+            return ((c * n0 - s * n1, s * n0 + c * n1, r),
+                    (i0 * f0 + i1 * f1 + i2 * f2, i3 * f0 + i4 * f1 + i5 * f2, i6 * f0 + i7 * f1 + i8 * f2))
+
+        return f
 
 
 def rot(c: float, s: float, v: Vec3) -> Vec3:

@@ -92,6 +92,41 @@ def test_mcap_library_reads_every_message_byte_identical_with_crcs(tmp_path: Pat
         assert all(ch.message_encoding == "protobuf" for ch in summary.channels.values())
 
 
+def test_message_writer_records_what_write_records(tmp_path: Path) -> None:
+    """``shipsync sim``'s closure path (:meth:`RunWriter.message_writer`, size-only chunk cuts plus
+    ``tick``) and :meth:`RunWriter.write` give the same messages, times, sequences and audit."""
+    msgs = []
+    for k in range(1, 400):
+        t = k * 0.1
+        for ship in c.SHIPS:
+            st_ = c.ShipState(t, f"plant-{ship}", k, ship, (k * 1.5, -k * 0.5, 0.01 * k), (2.5, 0.1, 0.01))
+            msgs += [(f"state/{ship}", "ShipState", st_, True), (f"pose/{ship}", c.POSE_KIND, c.pose_msg(st_), False)]
+    a, b = tmp_path / "write.mcap", tmp_path / "closure.mcap"
+    with mcaplog.RunWriter(a, run_id="t1", chunk_bytes=4096) as w:
+        for suffix, kind, m, numbered in msgs:
+            ns = round(m.stamp * 1e9)
+            w.write(suffix, kind, c.encode(m), log_time_ns=ns, publish_time_ns=ns, sequence=m.seq if numbered else None)
+        audit_a, received_a = w.audit(), w.received
+    with mcaplog.RunWriter(b, run_id="t1", chunk_bytes=4096) as w:
+        puts = {}
+        for suffix, kind, m, numbered in msgs:
+            if suffix not in puts:
+                puts[suffix] = w.message_writer(suffix, kind, c.encoder_for(kind), numbered=numbered)
+            puts[suffix](m)
+            w.tick()
+        audit_b, received_b = w.audit(), w.received
+    assert audit_a == audit_b and received_a == received_b == len(msgs)
+    assert all(v["missing"] == 0 and v["count"] == 399 for v in audit_b.values())
+
+    def read(path: Path) -> list[tuple[str, int, int, int, bytes]]:
+        with path.open("rb") as f:
+            r = SeekingReader(f, validate_crcs=True)
+            return [(ch.topic, m.log_time, m.publish_time, m.sequence, m.data) for _s, ch, m in r.iter_messages()]
+
+    got_a, got_b = read(a), read(b)
+    assert len(got_a) == len(msgs) and got_a == got_b
+
+
 def test_protobuf_decoder_of_mcap_decodes_from_the_registered_schemas(tmp_path: Path) -> None:
     msgs = _messages(20)
     path = tmp_path / "run.mcap"

@@ -65,6 +65,19 @@ def test_observer_equations_are_the_transcription(eta_s, e, eh, edh, ph, pdh) ->
     assert ob.main_accel(eta_s, e, correct=False) == (0.0, 0.0, 0.0)
 
 
+@given(eta_s=pos3, e=pos3, eh=pos3, edh=vel3, ph=pos3, pdh=vel3, correct=st.booleans(),
+       name=st.sampled_from(["paper", "mss"]))
+@SETTINGS
+def test_fused_observer_rhs_is_bit_identical_to_the_readable_one(eta_s, e, eh, edh, ph, pdh, correct,
+                                                                 name) -> None:
+    """``update`` integrates with :func:`fused_rhs`; it must give exactly the bits of ``_f``."""
+    v = vessel(name)
+    ob = SyncObserver(v, Gains.pole_placement(v, 0.05, 0.3))
+    c, s = math.cos(eta_s[2]), math.sin(eta_s[2])
+    x = (eh, edh, ph, pdh)
+    assert ob._rhs(c, s, eta_s, e, x, correct) == ob._f(c, s, eta_s, e, x, correct)
+
+
 def test_main_ship_estimates_are_11() -> None:
     ob = SyncObserver(V, G)
     ob.x = ObserverState((1.0, 2.0, 0.1), (0.1, 0.2, 0.01), (10.0, 20.0, 0.5), (1.0, 1.5, 0.02))

@@ -135,6 +135,21 @@ def test_reset_restores_the_initial_state_and_nu_dot_matches_the_model() -> None
     assert (p.eta, p.nu) == first
 
 
+_f = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+@given(eta=st.tuples(_f, _f, st.floats(-7.0, 7.0)), nu=st.tuples(_f, _f, st.floats(-0.5, 0.5)),
+       tau=st.tuples(*[st.floats(-2e6, 2e6, allow_nan=False)] * 3),
+       current=st.sampled_from([(0.0, 0.0, 0.0), (0.5, -0.3, 0.0), (0.0, 1.0, 0.0)]),
+       name=st.sampled_from(["paper", "mss"]))
+@settings(max_examples=300, deadline=None)
+def test_fused_rhs_is_bit_identical_to_the_readable_model(eta, nu, tau, current, name) -> None:
+    """The plant integrates with :meth:`Vessel.body_rhs`; it must give exactly the bits of
+    :meth:`Plant.deriv` (rot, rot_t, nu_dot), or lockstep and sim could part ways across versions."""
+    p = Plant(vessel(name), (0.0, 0.0, 0.0), current=current)
+    assert p._rhs(eta, nu, tau) == p.deriv(eta, nu, tau)
+
+
 @given(tau=st.tuples(*[st.floats(-1e8, 1e8, allow_nan=False)] * 3))
 @settings(max_examples=200, deadline=None)
 def test_saturate_clamps_per_dof(tau) -> None:

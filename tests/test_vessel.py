@@ -8,6 +8,9 @@ dynamics by integrating M_η η̈ + C_η η̇ + D_η η̇ = J τ with its own in
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +20,7 @@ from scipy.integrate import solve_ivp
 
 from shared.vessel import MSS, PAPER, PRESETS, J, Vessel, rot, rot_t, vessel, wrap
 
+ROOT = Path(__file__).resolve().parents[1]
 VESSELS = [Vessel(PAPER), Vessel(MSS)]
 
 finite = st.floats(-10.0, 10.0, allow_nan=False, allow_infinity=False)
@@ -238,3 +242,26 @@ def test_body_and_earth_fixed_simulations_agree(v) -> None:
     assert abs(eta_b[2, -1] - eta_b[2, 0]) > 0.5  # the run really turns, so C matters
     assert np.abs(eta_b - eta_e).max() < 1e-9
     assert np.abs(sb.y[3:] - nu_e).max() < 1e-9
+
+
+def test_services_step_without_importing_numpy() -> None:
+    """numpy is for the matrix forms only: a service building and stepping every node of a scenario, with
+    the bus, runtime and logger modules loaded, never imports it (it is most of a process's start-up)."""
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "import shared.bus, shared.runtime, shared.lockstep, shared.faults, shared.validate, shared.mcaplog\n"
+        "import services.plant, services.sensor, services.observer, services.controller, services.helm\n"
+        "import services.clock, services.logger\n"
+        "from shared.nodes import build_nodes\n"
+        "from shared.scenario import load_scenario\n"
+        "nodes, inbox = build_nodes(load_scenario(Path('scenarios/approach.toml'))), {}\n"
+        "for k in range(50):\n"
+        "    for n in nodes.values():\n"
+        "        inbox.update(n.step(k, inbox))\n"
+        "assert 'state/supply' in inbox and 'cmd/supply' in inbox, sorted(inbox)\n"
+        "print(sorted(m for m in ('numpy', 'scipy', 'rerun', 'matplotlib') if m in sys.modules))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]"

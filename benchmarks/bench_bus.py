@@ -12,6 +12,11 @@
   overruns; on ``plant-supply`` the measurement → applied thrust latency. Also the launcher's start-up:
   all services alive, and the first step seen.
 
+``realtime`` runs twice at 100 Hz: as a user without privileges gets it (the defaults), and in the
+real-time configuration (``--rt-priority 10 --spin-us 200``: SCHED_FIFO, and the last 200 µs before each
+deadline spent spinning rather than in a sleep whose wake-up latency is the jitter); 500 Hz in the latter.
+The lockstep runs' CPU time (all processes) gives ``cpu_floor``: the shortest tick this machine could run.
+
 ``python -m benchmarks.bench_bus [--quick] [--pairs N] [--rt-seconds S] [--rt-priority N]`` prints one
 JSON object. The same file is the echo process (``--pong``).
 """
@@ -20,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -133,12 +140,16 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
 def run_up(scenario: Path, clock: str, duration: float, out: Path, extra: list[str] = ()) -> dict[str, Any]:  # type: ignore[assignment]
     cmd = [PY, "-m", "services.cli", "up", str(scenario), "--clock", clock, "--duration", repr(duration),
            "--out", str(out), "--no-logger", "--viewer", "none", *extra]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                        timeout=duration * 3 + 120)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd[2:])} exited {p.returncode}: {p.stderr[-1500:]}")
     bus = json.loads((out / "bus.json").read_text(encoding="utf-8"))
     bus["command"] = " ".join(["shipsync", *cmd[4:]])
+    # the launcher waits for its children, so their CPU time is in its own children's total
+    bus["cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return bus
 
 
@@ -147,7 +158,20 @@ def lockstep_once(duration: float, tmp: Path, i: int) -> dict[str, Any]:
     c = bus["services"]["clock"]
     return {"ticks": c["ticks"], "tick_p50_ms": c["tick_p50_ms"], "tick_p99_ms": c["tick_p99_ms"],
             "tick_mean_ms": c["tick_mean_ms"], "ticks_per_s": c["ticks"] / c["wall_s"],
-            "alive_s": bus.get("alive_s"), "first_step_s": bus.get("first_step_s"), "command": bus["command"]}
+            "alive_s": bus.get("alive_s"), "first_step_s": bus.get("first_step_s"), "command": bus["command"],
+            "cpu_s": bus["cpu_s"]}
+
+
+def cpu_floor(long_runs: list[dict[str, Any]], short: dict[str, Any], rtt_ms: float) -> dict[str, Any]:
+    """CPU per lockstep tick over every process of the run (launcher, clock, seven services), from the
+    difference between long runs and a short one (start-up and shut-down cancel out). Spread perfectly
+    over the machine's cores that is the shortest tick this machine can run, whatever the protocol."""
+    cores = len(os.sched_getaffinity(0))
+    per_tick = [(r["cpu_s"] - short["cpu_s"]) / (r["ticks"] - short["ticks"]) * 1e3 for r in long_runs]
+    cpu_ms = median(per_tick)
+    return {"cpu_ms_per_tick": cpu_ms, "cores": cores, "floor_tick_ms": cpu_ms / cores,
+            "floor_over_rtt": cpu_ms / cores / rtt_ms, "short_ticks": short["ticks"],
+            "per_pair_cpu_ms": per_tick}
 
 
 def rated_scenario(tmp: Path, hz: float) -> Path:
@@ -157,9 +181,10 @@ def rated_scenario(tmp: Path, hz: float) -> Path:
     return p
 
 
-def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int) -> dict[str, Any]:
+def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_us: float) -> dict[str, Any]:
     extra = ["--rt-priority", str(rt_priority)] if rt_priority else []
-    bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}", extra)
+    extra += ["--spin-us", f"{spin_us:g}"] if spin_us else []
+    bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}-{rt_priority}-{spin_us:g}", extra)
     services = bus["services"]
     per = {s: {k: v[k] for k in ("steps", "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "overruns",
                                  "input_wait_p50_ms", "input_wait_p99_ms")}
@@ -172,7 +197,7 @@ def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int) -> dic
         "jitter_max_ms_worst": max(v["jitter_max_ms"] for v in per.values()),
         "overruns_total": sum(v["overruns"] for v in per.values()),
         "latency": {k: plant[k] for k in ("latency_n", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")},
-        "rt_priority": rt_priority, "command": bus["command"],
+        "rt_priority": rt_priority, "spin_us": spin_us, "command": bus["command"],
     }
 
 
@@ -184,7 +209,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep-duration", type=float, default=120.0, help="sim seconds per lockstep run")
     ap.add_argument("--rt-seconds", type=float, default=600.0, help="real time at 100 Hz, seconds (default 600)")
     ap.add_argument("--rt500-seconds", type=float, default=60.0, help="real time at 500 Hz, seconds (default 60)")
-    ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority for the services (default off)")
+    ap.add_argument("--rt-priority", type=int, default=10,
+                    help="real-time configuration: SCHED_FIFO priority of the services (default 10)")
+    ap.add_argument("--spin-us", type=float, default=200.0,
+                    help="real-time configuration: deadline spin of the services, µs (default 200)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--hub", help=argparse.SUPPRESS)
     ap.add_argument("--run-id", help=argparse.SUPPRESS)
@@ -216,12 +244,22 @@ def main(argv: list[str] | None = None) -> int:
         result["fanout7_p50_ms"] = median([p["fanout7"]["p50_ms"] for p in pairs])
         result["fanout7_over_rtt"] = median([p["fanout7_over_rtt"] for p in pairs])
         result["tick_over_fanout7"] = median([p["tick_over_fanout7"] for p in pairs])
+        log("bench_bus: a short lockstep run (10 s) for the CPU floor")
+        short = lockstep_once(10.0, tmp, 99)
+        result["cpu_floor"] = cpu_floor([p["lockstep"] for p in pairs], short, result["rtt_p50_ms"])
         result["startup_alive_s"] = median([p["lockstep"]["alive_s"] for p in pairs])
         result["startup_first_step_s"] = median([p["lockstep"]["first_step_s"] for p in pairs])
         result["realtime"] = {}
-        for hz, secs in ((100.0, a.rt_seconds), (500.0, a.rt500_seconds)):
-            log(f"bench_bus: real time at {hz:g} Hz for {secs:g} s")
-            result["realtime"][f"{hz:g}hz"] = realtime_once(hz, secs, tmp, a.rt_priority)
+        # the default (no privileges) and the real-time configuration a control deployment would use
+        rt = (a.rt_priority, a.spin_us)
+        for name, hz, secs, (prio, spin) in (("100hz", 100.0, a.rt_seconds, (0, 0.0)),
+                                             ("100hz-rt", 100.0, a.rt_seconds, rt),
+                                             ("500hz-rt", 500.0, a.rt500_seconds, rt)):
+            log(f"bench_bus: real time at {hz:g} Hz for {secs:g} s (rt priority {prio}, spin {spin:g} µs)")
+            try:
+                result["realtime"][name] = realtime_once(hz, secs, tmp, prio, spin)
+            except RuntimeError as exc:  # SCHED_FIFO refused (no privileges): say so in the report
+                result["realtime"][name] = {"hz": hz, "rt_priority": prio, "spin_us": spin, "error": str(exc)}
     emit(result)
     return 0
 

@@ -393,11 +393,32 @@ def render_bus(d: dict[str, Any]) -> Section:
     s.figures.append(Figure("lockstep tick / Zenoh round trip (p50)",
                             f"{f3(x, '×')} ({f3(d['tick_p50_ms'])} / {f3(d['rtt_p50_ms'])} ms)", "≤ 2×",
                             verdict(None if x is None else x <= 2.0), "bus"))
+    cf = d.get("cpu_floor")
+    if cf:
+        s.body += [f"**Why the tick cannot reach 2× the round trip here**: a lockstep tick costs "
+                   f"{f3(cf['cpu_ms_per_tick'], 'ms')} of CPU summed over every process of the run (launcher, "
+                   f"clock, seven services; CPU time of long runs minus a {f3(cf['short_ticks'])}-tick run, per "
+                   f"extra tick, median over the pairs). Spread perfectly over this machine's {cf['cores']} cores "
+                   f"that alone is {f3(cf['floor_tick_ms'], 'ms')} per tick = {f3(cf['floor_over_rtt'], '×')} the "
+                   f"round trip, before any waiting: the target needs less work per tick or more cores, not "
+                   f"a better protocol. The measured tick is {f3(d['tick_p50_ms'] / cf['floor_tick_ms'], '×')} "
+                   f"that floor.", ""]
+        s.figures.append(Figure("lockstep CPU floor (CPU per tick / cores) / round trip",
+                                f"{f3(cf['floor_over_rtt'], '×')} ({f3(cf['floor_tick_ms'])} ms)", "(reported)",
+                                "info", "bus"))
     for rt in d.get("realtime", {}).values():
         hz = rt["hz"]
         hzs = f"{hz:g}"
+        config = (f"real-time configuration: SCHED_FIFO {rt['rt_priority']}, {rt['spin_us']:g} µs deadline spin"
+                  if rt.get("rt_priority") else "defaults, no privileges")
+        if "error" in rt:
+            s.body += [f"**Real time at {hzs} Hz** ({config}): not run here: {rt['error']}", ""]
+            continue
         lat = rt["latency"]
-        s.body += [f"**Real time at {hzs} Hz** for {f3(rt['seconds'], 's')} (`{rt['command']}`): wake-up "
+        # the targets are judged on the real-time configuration; the defaults are reported beside it
+        gated = hz == 100.0 and bool(rt.get("rt_priority"))
+        label = f"{hzs} Hz ({'real-time configuration' if rt.get('rt_priority') else 'defaults'})"
+        s.body += [f"**Real time at {hzs} Hz**, {config}, for {f3(rt['seconds'], 's')} (`{rt['command']}`): wake-up "
                    f"lateness against the absolute deadlines per service; measurement → applied thrust on "
                    f"plant-supply p50 / p99 / max {f3(lat['latency_p50_ms'])} / {f3(lat['latency_p99_ms'])} / "
                    f"{f3(lat['latency_max_ms'])} ms ({f3(lat['latency_n'])} samples).", ""]
@@ -405,14 +426,13 @@ def render_bus(d: dict[str, Any]) -> Section:
             [svc, f3(v["steps"]), f3(v["jitter_p50_ms"]), f3(v["jitter_p99_ms"]), f3(v["jitter_max_ms"]),
              f3(v["overruns"])] for svc, v in rt["services"].items()])
         j, lp, ov = num(rt["jitter_p99_ms_worst"]), num(lat["latency_p99_ms"]), rt["overruns_total"]
-        gated = hz == 100.0
-        s.figures.append(Figure(f"real time {hzs} Hz, period jitter p99 (worst service)", f3(j, "ms"),
+        s.figures.append(Figure(f"real time {label}, period jitter p99 (worst service)", f3(j, "ms"),
                                 "≤ 0.5 ms" if gated else "(reported)",
                                 verdict(None if j is None else j <= 0.5) if gated else "info", "bus"))
-        s.figures.append(Figure(f"real time {hzs} Hz, measurement → thrust latency p99", f3(lp, "ms"),
+        s.figures.append(Figure(f"real time {label}, measurement → thrust latency p99", f3(lp, "ms"),
                                 "≤ 2 ms" if gated else "(reported)",
                                 verdict(None if lp is None else lp <= 2.0) if gated else "info", "bus"))
-        s.figures.append(Figure(f"real time {hzs} Hz, overruns (all services)", f3(ov),
+        s.figures.append(Figure(f"real time {label}, overruns (all services)", f3(ov),
                                 "0" if gated else "(reported)", verdict(ov == 0) if gated else "info", "bus"))
     return s
 

@@ -47,6 +47,7 @@ from shared.bus import (
     declare_alive,
     open_session,
 )
+from shared.cliargs import nonneg
 from shared.contract import Estimate, ShipState
 from shared.errors import UserError
 from shared.runtime import CLOCKS, ENV_PARENT, StopFlag, stop_on_signals
@@ -86,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="longest wait for every service to come alive (default 30)")
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
                         help="real time: run the stepped services with SCHED_FIFO priority N (default off)")
+    parser.add_argument("--spin-us", type=nonneg("microseconds"), default=0.0, metavar="US",
+                        help="real time: the stepped services spin the last US µs before each deadline "
+                             "(default 0; with --rt-priority, 200 keeps wake-ups within tens of µs)")
     g = parser.add_argument_group("faults (docs/FAULTS.md)")
     g.add_argument("--fault", action="append", default=[], type=_fault_arg, metavar="KIND,key=GLOB,...",
                    help="inject a fault, e.g. drop,key=meas/*,p=0.3 (repeatable; given to every stepped "
@@ -297,6 +301,8 @@ def _plan(args: argparse.Namespace, sc: Any, out: Path, bus_args: list[str]) -> 
             run += ["--speed", repr(args.speed)]
         if args.rt_priority:
             run += ["--rt-priority", str(args.rt_priority)]
+        if args.spin_us:
+            run += ["--spin-us", repr(args.spin_us)]
     stats = out / "stats"
     stats.mkdir(parents=True, exist_ok=True)
     for f in args.fault:

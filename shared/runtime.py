@@ -51,6 +51,7 @@ from shared.bus import (
     declare_alive,
     session_scope,
 )
+from shared.cliargs import nonneg
 from shared.contract import ACK, HEALTH, SHIPS, TICK, Ack, Health, ShipState, Tick
 from shared.errors import UserError
 
@@ -103,6 +104,7 @@ class LoopOptions:
     start_timeout_s: float = 0.0    # real time: longest wait for the start (0 = forever)
     stats_path: str | None = None   # write the whole run's statistics here as JSON at exit
     rt_priority: int = 0            # > 0: SCHED_FIFO priority for the process (needs privileges)
+    spin_s: float = 0.0             # real time: stay awake (spinning) this long before each deadline
     sensor_every: int = 1           # sensor period in ticks (measurements are waited for on those ticks)
     fresh_wait_s: float | None = None  # real time: longest wait for this tick's input; None = default
     settle_s: float = 0.2           # lockstep: tick 0 waits this long after this service saw everyone alive
@@ -236,6 +238,9 @@ def tune_process(rt_priority: int = 0) -> None:
     libc = _libc()
     if libc is not None and sys.platform.startswith("linux"):
         libc.prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK, 1 ns
+    # a deadline wake-up needs the GIL, which a zenoh callback may hold: ask for it back after
+    # 0.1 ms rather than the default 5 ms
+    sys.setswitchinterval(1e-4)
     if rt_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
@@ -359,7 +364,8 @@ class ServiceLoop:
         s.update(service=self.service, clock=self.opts.clock, wall_s=wall,
                  rate_hz=s["steps"] / wall if wall > 0 else 0.0, received=self.reader.received,
                  rejected=self.reader.rejected, last_reject=self.reader.last_reject,
-                 published=self.writer.published)
+                 published=self.writer.published, rt_priority=self.opts.rt_priority,
+                 spin_us=self.opts.spin_s * 1e6)
         line = (f"{self.service}: {s['steps']} steps in {wall:.2f} s, overruns {s['overruns']}, "
                 f"rejected {s['rejected']}")
         if not self.lockstep:
@@ -411,13 +417,15 @@ class ServiceLoop:
         wait_ns = round(wait_s * 1e9)
         every = max(1, o.sensor_every)
         stats, stop, arrival, inbox_k = self.stats, self.stop, self.arrival, self.inbox_k
+        spin_ns = round(o.spin_s * 1e9)
         stats.started_ns = stats.window_start_ns = time.monotonic_ns()
         while k <= o.last_tick and not stop:
             deadline = mono_epoch + k * period_ns
-            left = deadline - time.monotonic_ns()
+            left = deadline - spin_ns - time.monotonic_ns()
             if left > 0 and stop.wait(left / 1e9):
                 break
-            woke = time.monotonic_ns()
+            while (woke := time.monotonic_ns()) < deadline:
+                pass  # the last ``spin_ns`` spent awake: a sleep's wake-up is late by its own latency
             with arrival:
                 need = [s for s in fresh if k % every == 0 or not s.startswith("meas/")] if wait_ns else []
                 if need:
@@ -610,6 +618,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_clock: str = "
                    help="offset within the period (default: by role, sensor first, plant last)")
     g.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run with SCHED_FIFO priority N (needs privileges; default off)")
+    g.add_argument("--spin-us", type=nonneg("microseconds"), default=0.0, metavar="US",
+                   help="sleep until US µs before each deadline and spin the rest: wake-ups on time to "
+                        "a few µs instead of the sleep's latency, for US µs of CPU a period (default 0)")
     parser.add_argument("--stats", default=None, metavar="FILE",
                         help="write the run's step/jitter/latency statistics to FILE as JSON at exit")
     from shared.faults import add_fault_arguments
@@ -641,7 +652,7 @@ def loop_options(args: argparse.Namespace, sc: Any) -> LoopOptions:
         health_every=max(1, round(sc.tick_hz / sc.health_hz)), speed=args.speed, start_at=args.start_at,
         sensor_every=sc.sensor_every,
         phase_s=None if args.phase_ms is None else args.phase_ms / 1e3, stats_path=args.stats,
-        rt_priority=args.rt_priority,
+        rt_priority=args.rt_priority, spin_s=args.spin_us / 1e6,
     )
 
 

@@ -216,8 +216,9 @@ def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str,
     run = f"rt{os.getpid()}"
     with open_session(BusOptions(run_id="spy", listen=(hub,))) as session:
         spy = Spy(session)
+        # --spin-us: every real-time figure below is judged with the deadline spin on
         p = subprocess.Popen(up("--clock", "realtime", "--duration", "20", "--run-id", run, "--connect", hub,
-                                "--out", str(out), *QUIET),
+                                "--out", str(out), "--spin-us", "150", *QUIET),
                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             _, err = p.communicate(timeout=120)
@@ -260,6 +261,13 @@ def test_realtime_supply_ship_converges_as_in_one_process(realtime_run: dict[str
     services = realtime_run["bus"]["services"]
     for s in STEPPED:
         assert services[s]["steps"] == 201 and services[s]["rejected"] == 0, (s, services[s])
+        assert services[s]["spin_us"] == 150.0 and services[s]["rt_priority"] == 0, (s, services[s])
+
+
+def test_spin_us_must_be_a_non_negative_number() -> None:
+    p = subprocess.run(up("--spin-us", "-5", "--clock", "realtime"), cwd=REPO, capture_output=True, text=True,
+                       timeout=30)
+    assert p.returncode == 2 and "--spin-us" in p.stderr and "'-5'" in p.stderr, p.stderr
 
 
 @pytest.mark.timeout(200)

@@ -163,15 +163,7 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
         raise UserError(f"--viewer {opts.viewer!r}: expected one of {', '.join(MODES)}")
     station = _station(opts.scenario)
     rec, sink = None, Sink("none")
-    if opts.viewer != "none":
-        rec = rr_out.new_recording(f"{bus.run_id}-{time.time_ns()}", name=f"shipsync {bus.run_id}")
-        try:
-            sink = rr_out.attach(rec, opts.viewer, build_blueprint(), out=opts.out / "run.rrd",
-                                 web_port=opts.web_port, grpc_port=opts.grpc_port, spawn_port=opts.spawn_port)
-        except (ViewerError, OSError) as exc:
-            raise UserError(f"--viewer {opts.viewer}: {exc}") from None
     stopper = stop if stop is not None else StopFlag()
-    bridge = Bridge(rec, station)
     session = reader = writer = token = None
     try:
         # not a ``with`` block: the recording is finished before any zenoh teardown, which is bounded
@@ -179,7 +171,18 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
         reader = Reader(session, bus.run_id, SUBSCRIBED)
         stopper.events = reader.events
         writer = Writer(session, bus.run_id)
+        # alive as soon as subscribed (what arrives from here on waits in the reader's queue): the rerun
+        # import below is the longest start-up of any process, and the run need not wait for it
         token = declare_alive(session, bus.run_id, SERVICE)
+        if opts.viewer != "none":
+            rec = rr_out.new_recording(f"{bus.run_id}-{time.time_ns()}", name=f"shipsync {bus.run_id}")
+            try:
+                sink = rr_out.attach(rec, opts.viewer, build_blueprint(), out=opts.out / "run.rrd",
+                                     web_port=opts.web_port, grpc_port=opts.grpc_port,
+                                     spawn_port=opts.spawn_port)
+            except (ViewerError, OSError) as exc:
+                raise UserError(f"--viewer {opts.viewer}: {exc}") from None
+        bridge = Bridge(rec, station)
         if on_ready is not None:
             on_ready(sink)
         try:

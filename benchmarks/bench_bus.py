@@ -181,10 +181,21 @@ def rated_scenario(tmp: Path, hz: float) -> Path:
     return p
 
 
+def steal_ms() -> float | None:
+    """CPU time the hypervisor took from this VM so far (``steal`` in /proc/stat), ms; None if unknown."""
+    try:
+        fields = Path("/proc/stat").read_text(encoding="ascii").splitlines()[0].split()
+        return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_us: float) -> dict[str, Any]:
     extra = ["--rt-priority", str(rt_priority)] if rt_priority else []
     extra += ["--spin-us", f"{spin_us:g}"] if spin_us else []
+    s0 = steal_ms()
     bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}-{rt_priority}-{spin_us:g}", extra)
+    s1 = steal_ms()
     services = bus["services"]
     per = {s: {k: v[k] for k in ("steps", "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "overruns",
                                  "input_wait_p50_ms", "input_wait_p99_ms")}
@@ -198,6 +209,8 @@ def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_u
         "overruns_total": sum(v["overruns"] for v in per.values()),
         "latency": {k: plant[k] for k in ("latency_n", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")},
         "rt_priority": rt_priority, "spin_us": spin_us, "command": bus["command"],
+        # machine-wide stalls (every service overruns in the same period) show up here, not in shipsync
+        "steal_ms": None if s0 is None or s1 is None else s1 - s0,
     }
 
 

@@ -421,7 +421,10 @@ def render_bus(d: dict[str, Any]) -> Section:
         s.body += [f"**Real time at {hzs} Hz**, {config}, for {f3(rt['seconds'], 's')} (`{rt['command']}`): wake-up "
                    f"lateness against the absolute deadlines per service; measurement → applied thrust on "
                    f"plant-supply p50 / p99 / max {f3(lat['latency_p50_ms'])} / {f3(lat['latency_p99_ms'])} / "
-                   f"{f3(lat['latency_max_ms'])} ms ({f3(lat['latency_n'])} samples).", ""]
+                   f"{f3(lat['latency_max_ms'])} ms ({f3(lat['latency_n'])} samples)"
+                   + (f"; the hypervisor took {f3(rt['steal_ms'], 'ms')} of CPU from this VM during the run "
+                      f"(steal time: stalls every service sees at once)" if rt.get("steal_ms") is not None
+                      else "") + ".", ""]
         s.body += table(["service", "steps", "jitter p50 ms", "jitter p99 ms", "jitter max ms", "overruns"], [
             [svc, f3(v["steps"]), f3(v["jitter_p50_ms"]), f3(v["jitter_p99_ms"]), f3(v["jitter_max_ms"]),
              f3(v["overruns"])] for svc, v in rt["services"].items()])

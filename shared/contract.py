@@ -18,7 +18,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any, ClassVar
 
 Vec3 = tuple[float, float, float]
@@ -353,15 +353,21 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
+@lru_cache(maxsize=4)
+def _pose_time(stamp: float) -> bytes:
+    """The ``google.protobuf.Timestamp`` field of a pose; both ships' poses of a tick share it."""
+    sec = math.floor(stamp)
+    ts = b"\x08" + _int64(int(sec)) + b"\x10" + _nanos(min(round((stamp - sec) * 1e9), 999_999_999))
+    return b"\x0a" + bytes((len(ts),)) + ts
+
+
 def _encode_pose(p: PoseMsg) -> bytes:
     """``foxglove.PoseInFrame`` by hand: it is on the hot path twice a tick, and the upb message build
     costs ~9 µs; the bytes decode identically (tests compare with :func:`pose_of_values`)."""
-    sec = math.floor(p.stamp)
-    ts = b"\x08" + _int64(int(sec)) + b"\x10" + _nanos(min(round((p.stamp - sec) * 1e9), 999_999_999))
     half = 0.5 * p.yaw
     pose = (_POS(0x0A, 27, 0x09, p.x, 0x11, p.y, 0x19, 0.0)
             + _QUAT(0x12, 36, 0x09, 0.0, 0x11, 0.0, 0x19, math.sin(half), 0x21, math.cos(half)))
-    return b"\x0a" + bytes((len(ts),)) + ts + b"\x12\x05world\x1a" + bytes((len(pose),)) + pose
+    return _pose_time(p.stamp) + b"\x12\x05world\x1a" + bytes((len(pose),)) + pose
 
 
 def _tag(number: int, wire: int) -> bytes:

@@ -44,14 +44,12 @@ def feedforward_pd(vessel: Vessel, psi_s: float, acc_ff: Vec3, vel_c: Vec3, vel_
     with a = acc_ff, w = vel_c (the velocity inside C), v = vel_ff.
     """
     c, s = math.cos(psi_s), math.sin(psi_s)
-    Ma = vessel.eta_mul(vessel.M, c, s, acc_ff)
-    Cv = vessel.C_eta_mul(c, s, vel_c, vel_ff)
-    Dv = vessel.eta_mul(vessel.D, c, s, vel_ff)
+    mcd = vessel.mcd(c, s, acc_ff, vel_c, vel_ff)  # M_η a + C_η(w) v + D_η v in one call
     Kp, Kd = g.Kp, g.Kd
     tau_eta = (
-        Ma[0] + Cv[0] + Dv[0] - Kd[0] * e_dot[0] - Kp[0] * e[0],
-        Ma[1] + Cv[1] + Dv[1] - Kd[1] * e_dot[1] - Kp[1] * e[1],
-        Ma[2] + Cv[2] + Dv[2] - Kd[2] * e_dot[2] - Kp[2] * e[2],
+        mcd[0] - Kd[0] * e_dot[0] - Kp[0] * e[0],
+        mcd[1] - Kd[1] * e_dot[1] - Kp[1] * e[1],
+        mcd[2] - Kd[2] * e_dot[2] - Kp[2] * e[2],
     )
     return rot_t(c, s, tau_eta)
 

@@ -126,13 +126,14 @@ class Helm:
         eta_dot = (c * nu[0] - s * nu[1], s * nu[0] + c * nu[1], nu[2])
         e = (eta[0] - eta_d[0], eta[1] - eta_d[1], wrap(eta[2] - eta_d[2]))
         ed = (eta_dot[0] - eta_d_dot[0], eta_dot[1] - eta_d_dot[1], eta_dot[2] - eta_d_dot[2])
-        z = self.z
+        z, im = self.z, self.i_max
         # conditional integration (anti-windup): the integral is clamped to what saturation can hold
-        self.z = tuple(min(max(z[i] + dt * e[i], -self.i_max[i]), self.i_max[i]) for i in range(3))
-        Ma = ve.eta_mul(ve.M, c, s, eta_d_ddot)
-        Cv = ve.C_eta_mul(c, s, eta_dot, eta_d_dot)
-        Dv = ve.eta_mul(ve.D, c, s, eta_d_dot)
+        self.z = (min(max(z[0] + dt * e[0], -im[0]), im[0]), min(max(z[1] + dt * e[1], -im[1]), im[1]),
+                  min(max(z[2] + dt * e[2], -im[2]), im[2]))
+        mcd = ve.mcd(c, s, eta_d_ddot, eta_dot, eta_d_dot)  # M_η η̈_d + C_η(η̇) η̇_d + D_η η̇_d
         Kp, Kd, Ki, z = self.Kp, self.Kd, self.Ki, self.z
-        tau_eta = tuple(Ma[i] + Cv[i] + Dv[i] - Kd[i] * ed[i] - Kp[i] * e[i] - Ki[i] * z[i] for i in range(3))
-        tau = rot_t(c, s, tau_eta)  # type: ignore[arg-type]
+        tau_eta = (mcd[0] - Kd[0] * ed[0] - Kp[0] * e[0] - Ki[0] * z[0],
+                   mcd[1] - Kd[1] * ed[1] - Kp[1] * e[1] - Ki[1] * z[1],
+                   mcd[2] - Kd[2] * ed[2] - Kp[2] * e[2] - Ki[2] * z[2])
+        tau = rot_t(c, s, tau_eta)
         return tau, saturate(tau, self.sat)

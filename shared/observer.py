@@ -140,8 +140,7 @@ def fused_rhs(vessel: Vessel, gains: Gains) -> Callable[[float, float, Vec3, Vec
     """(7)–(10) as one closure ``f(c, s, eta_s, e, x, correct)``: the operations of
     :meth:`SyncObserver._f` (``C_eta_mul``, three ``eta_mul``) in the same order, so the same bits,
     inlined with the matrix entries and gains bound once. The observer evaluates it four times a step."""
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = vessel.A
-    d0, d1, d2, d3, d4, d5, d6, d7, d8 = vessel.D
+    cd = vessel.cd
     i0, i1, i2, i3, i4, i5, i6, i7, i8 = vessel.Minv
     kp0, kp1, kp2 = gains.Kp
     kd0, kd1, kd2 = gains.Kd
@@ -159,18 +158,10 @@ def fused_rhs(vessel: Vessel, gains: Gains) -> Callable[[float, float, Vec3, Vec
             l10 = l11 = l12 = l20 = l21 = l22 = 0.0
         p0, p1, p2 = pdh
         q0, q1, q2 = edh
-        # C_eta(ψ, η̂̇_s) ê̇ (Christoffel form) and D_eta ê̇, both from the body-frame ê̇
-        xb0, xb1 = c * p0 + s * p1, -s * p0 + c * p1
-        yb0, yb1 = c * q0 + s * q1, -s * q0 + c * q1
-        ax0, ax1, ax2 = a0 * xb0 + a1 * xb1 + a2 * p2, a3 * xb0 + a4 * xb1 + a5 * p2, a6 * xb0 + a7 * xb1 + a8 * p2
-        ay0, ay1, ay2 = a0 * yb0 + a1 * yb1 + a2 * q2, a3 * yb0 + a4 * yb1 + a5 * q2, a6 * yb0 + a7 * yb1 + a8 * q2
-        b0 = 0.5 * (ay0 * p2 + ax0 * q2)
-        b1 = 0.5 * (ay1 * p2 + ax1 * q2)
-        b2 = 0.5 * (ay2 * p2 + ax2 * q2 - (ax0 * yb0 + ax1 * yb1 + ax2 * q2))
-        y0, y1, y2 = d0 * yb0 + d1 * yb1 + d2 * q2, d3 * yb0 + d4 * yb1 + d5 * q2, d6 * yb0 + d7 * yb1 + d8 * q2
-        Q0 = c * b0 - s * b1 + (c * y0 - s * y1) + kd0 * q0
-        Q1 = s * b0 + c * b1 + (s * y0 + c * y1) + kd1 * q1
-        Q2 = b2 + y2 + kd2 * q2
+        ce = cd(c, s, pdh, edh)  # C_eta(ψ, η̂̇_s) ê̇ + D_eta ê̇
+        Q0 = ce[0] + kd0 * q0
+        Q1 = ce[1] + kd1 * q1
+        Q2 = ce[2] + kd2 * q2
         # M_eta⁻¹ [Q + K_p ê] and M_eta⁻¹ [Q + K_p e]
         u0, u1, u2 = Q0 + kp0 * eh[0], Q1 + kp1 * eh[1], Q2 + kp2 * eh[2]
         ub0, ub1 = c * u0 + s * u1, -s * u0 + c * u1

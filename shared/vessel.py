@@ -119,6 +119,7 @@ class Vessel:
         self.A: Mat3 = (-m[3] - m[1], -m[4] + m[0], -m[5],
                         m[0] - m[4], m[1] + m[3], m[2],
                         -m[7], m[6], 0.0)
+        self.cd = self._cd_kernel()
         self.mcd = self._mcd_kernel()
 
     @cached_property
@@ -258,21 +259,14 @@ class Vessel:
         return f
 
 
-    def _mcd_kernel(self) -> Callable[[float, float, Vec3, Vec3, Vec3], Vec3]:
-        """``mcd(c, s, a, w, v)`` = :math:`M_\\eta a + C_\\eta(\\psi, w)\\,v + D_\\eta v` with c = cos ψ,
-        s = sin ψ: the model part of laws (2), (6) and of the helm's DP law, as one call. The operations
-        of ``eta_mul(M)``, ``C_eta_mul`` and ``eta_mul(D)`` summed in that order (the same bits)."""
-        m0, m1, m2, m3, m4, m5, m6, m7, m8 = self.M
+    def _cd_kernel(self) -> Callable[[float, float, Vec3, Vec3], Vec3]:
+        """``cd(c, s, w, v)`` = :math:`C_\\eta(\\psi, w)\\,v + D_\\eta v` with c = cos ψ, s = sin ψ (the
+        Christoffel form): the operations of ``C_eta_mul`` and ``eta_mul(D)`` summed in that order, so
+        the same bits, in one call. The observers' (8), (10) and, through ``mcd``, the laws use it."""
         d0, d1, d2, d3, d4, d5, d6, d7, d8 = self.D
         a0, a1, a2, a3, a4, a5, a6, a7, a8 = self.A
 
-        def mcd(c: float, s: float, a: Vec3, w: Vec3, v: Vec3) -> Vec3:
-            # M_η a
-            ab0, ab1, ab2 = c * a[0] + s * a[1], -s * a[0] + c * a[1], a[2]
-            y0 = m0 * ab0 + m1 * ab1 + m2 * ab2
-            y1 = m3 * ab0 + m4 * ab1 + m5 * ab2
-            y2 = m6 * ab0 + m7 * ab1 + m8 * ab2
-            # C_η(ψ, w) v, Christoffel form
+        def cd(c: float, s: float, w: Vec3, v: Vec3) -> Vec3:
             w0, w1, w2 = w
             v0, v1, v2 = v
             xb0, xb1 = c * w0 + s * w1, -s * w0 + c * w1
@@ -282,13 +276,26 @@ class Vessel:
             b0 = 0.5 * (ay0 * w2 + ax0 * v2)
             b1 = 0.5 * (ay1 * w2 + ax1 * v2)
             b2 = 0.5 * (ay2 * w2 + ax2 * v2 - (ax0 * yb0 + ax1 * yb1 + ax2 * v2))
-            # D_η v
             z0 = d0 * yb0 + d1 * yb1 + d2 * v2
             z1 = d3 * yb0 + d4 * yb1 + d5 * v2
             z2 = d6 * yb0 + d7 * yb1 + d8 * v2
-            return (c * y0 - s * y1 + (c * b0 - s * b1) + (c * z0 - s * z1),
-                    s * y0 + c * y1 + (s * b0 + c * b1) + (s * z0 + c * z1),
-                    y2 + b2 + z2)
+            return (c * b0 - s * b1 + (c * z0 - s * z1), s * b0 + c * b1 + (s * z0 + c * z1), b2 + z2)
+
+        return cd
+
+    def _mcd_kernel(self) -> Callable[[float, float, Vec3, Vec3, Vec3], Vec3]:
+        """``mcd(c, s, a, w, v)`` = :math:`M_\\eta a + [C_\\eta(\\psi, w)\\,v + D_\\eta v]`: the model part
+        of laws (2), (6) and of the helm's DP law, as one call (``eta_mul(M)`` plus ``cd``, same bits)."""
+        m0, m1, m2, m3, m4, m5, m6, m7, m8 = self.M
+        cd = self.cd
+
+        def mcd(c: float, s: float, a: Vec3, w: Vec3, v: Vec3) -> Vec3:
+            ab0, ab1, ab2 = c * a[0] + s * a[1], -s * a[0] + c * a[1], a[2]
+            y0 = m0 * ab0 + m1 * ab1 + m2 * ab2
+            y1 = m3 * ab0 + m4 * ab1 + m5 * ab2
+            y2 = m6 * ab0 + m7 * ab1 + m8 * ab2
+            q = cd(c, s, w, v)
+            return (c * y0 - s * y1 + q[0], s * y0 + c * y1 + q[1], y2 + q[2])
 
         return mcd
 

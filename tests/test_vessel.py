@@ -270,9 +270,11 @@ def test_services_step_without_importing_numpy() -> None:
 @given(psi=angle, a=vec3, w=vec3, v=vec3)
 @SETTINGS
 def test_fused_mcd_is_bit_identical_to_the_three_kernels(psi, a, w, v) -> None:
-    """Laws (2)/(6) and the helm use ``mcd``; it must give exactly the bits of
-    ``eta_mul(M) + C_eta_mul + eta_mul(D)`` summed in that order."""
+    """Laws (2)/(6) and the helm use ``mcd``, the observers ``cd``; they must give exactly the bits of
+    ``eta_mul(M) + (C_eta_mul + eta_mul(D))``."""
     for ve in VESSELS:
         c, s = math.cos(psi), math.sin(psi)
         Ma, Cv, Dv = ve.eta_mul(ve.M, c, s, a), ve.C_eta_mul(c, s, w, v), ve.eta_mul(ve.D, c, s, v)
-        assert ve.mcd(c, s, a, w, v) == tuple(Ma[i] + Cv[i] + Dv[i] for i in range(3))
+        cd = tuple(Cv[i] + Dv[i] for i in range(3))
+        assert ve.cd(c, s, w, v) == cd
+        assert ve.mcd(c, s, a, w, v) == tuple(Ma[i] + cd[i] for i in range(3))

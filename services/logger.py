@@ -35,9 +35,9 @@ from shared.bus import (
     add_bus_arguments,
     bounded,
     bus_options,
-    close_bounded,
     declare_alive,
     open_session,
+    teardown,
 )
 from shared.contract import HEALTH, Health, root
 from shared.errors import UserError
@@ -113,7 +113,7 @@ def main(opts: BusOptions, out_dir: Path, *, scenario: Path | None = None, flush
                 writer.close(status)
         else:
             writer.close(status)
-        _teardown(session, token, bus)
+        teardown(session, token, bus, say=_say)
     return 0
 
 
@@ -133,20 +133,6 @@ def _stop_recording(sub: Any, rec: _Recorder) -> bool:
         _say(f"{TEARDOWN_NOTE} (subscriber undeclared: {ok}, queue drained: {not rec.is_alive()})")
         return False
     return True
-
-
-def _teardown(session: Any, token: Any, bus: Writer | None) -> None:
-    """Undeclare and close, each step bounded: the file is already finished, so a hang here must not
-    turn a clean stop into a SIGKILL."""
-    steps: list[tuple[str, Callable[[], object]]] = []
-    if token is not None:
-        steps.append(("liveliness token", token.undeclare))
-    if bus is not None:
-        steps.append(("publishers", bus.close))
-    if session is not None:
-        steps.append(("session", session.close))
-    if (hung := close_bounded(steps)) is not None:
-        _say(f"closing the {hung} took over {TEARDOWN_S:g} s; exiting without waiting for it")
 
 
 QUEUE = 100_000  # samples buffered between the network and the writer before zenoh pushes back

@@ -243,6 +243,22 @@ def close_bounded(steps: Iterable[tuple[str, Callable[[], object]]], timeout_s: 
     return None
 
 
+def teardown(session: Any, token: Any = None, writer: Writer | None = None, *,
+             say: Callable[[str], None]) -> None:
+    """Undeclare ``token``, close ``writer``'s publishers, close ``session`` (any may be None), each step
+    bounded; a step that hangs is reported through ``say`` and the rest skipped. For a service whose
+    own output (a file) is already finished: a hang here must not turn a clean stop into a SIGKILL."""
+    steps: list[tuple[str, Callable[[], object]]] = []
+    if token is not None:
+        steps.append(("liveliness token", token.undeclare))
+    if writer is not None:
+        steps.append(("publishers", writer.close))
+    if session is not None:
+        steps.append(("session", session.close))
+    if (hung := close_bounded(steps)) is not None:
+        say(f"closing the {hung} took over {TEARDOWN_S:g} s; exiting without waiting for it")
+
+
 @contextlib.contextmanager
 def session_scope(opts: BusOptions, *, who: str = "shipsync") -> Iterator[zenoh.Session]:
     """:func:`open_session` for a ``with`` block whose close is bounded (:data:`TEARDOWN_S`): a close

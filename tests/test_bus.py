@@ -26,6 +26,7 @@ from shared.bus import (
     bus_options,
     declare_alive,
     open_session,
+    teardown,
     zenoh_config,
 )
 from shared.contract import Command, KeySeq, ShipState, decode, encode, pose_of
@@ -293,3 +294,13 @@ def test_bounded_raises_what_the_call_raised() -> None:
 
     with pytest.raises(BusError, match="teardown failed"):
         bounded(boom, 5.0, "boom")
+
+
+def test_teardown_closes_a_real_session_token_and_writer() -> None:
+    port = free_port()
+    session = open_session(BusOptions(run_id="td", listen=(f"tcp/127.0.0.1:{port}",)))
+    token = declare_alive(session, "td", "logger")
+    writer = Writer(session, "td")
+    said: list[str] = []
+    teardown(session, token, writer, say=said.append)
+    assert said == [] and session.is_closed()

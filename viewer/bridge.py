@@ -41,9 +41,9 @@ from shared.bus import (
     add_bus_arguments,
     bounded,
     bus_options,
-    close_bounded,
     declare_alive,
     open_session,
+    teardown,
 )
 from shared.contract import HEALTH, SERVICES, Health
 from shared.errors import UserError
@@ -153,6 +153,10 @@ def _drain(reader: Reader, limit: int) -> list[Any]:
     return out
 
 
+def _say(line: str) -> None:
+    print(f"shipsync-viewer: {line}", file=sys.stderr, flush=True)
+
+
 def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
          on_ready: Callable[[Sink], None] | None = None) -> int:
     """Stream run ``bus.run_id`` into the viewer sink until ``stop`` is set."""
@@ -202,15 +206,7 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
                 _say(f"warning: not everything reached the viewer: {exc}")
             rec.disconnect()
         sink.close()
-        steps: list[tuple[str, Callable[[], object]]] = []
-        if token is not None:
-            steps.append(("liveliness token", token.undeclare))
-        if writer is not None:
-            steps.append(("publishers", writer.close))
-        if session is not None:
-            steps.append(("session", session.close))
-        if (hung := close_bounded(steps)) is not None:
-            _say(f"closing the {hung} took over {TEARDOWN_S:g} s; exiting without waiting for it")
+        teardown(session, token, writer, say=_say)
     return 0
 
 
@@ -315,6 +311,3 @@ def cli(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(cli())
 
-
-def _say(line: str) -> None:
-    print(f"shipsync-viewer: {line}", file=sys.stderr, flush=True)

@@ -345,6 +345,7 @@ class McapSink:
         self.end_time = 0
         self._buf = bytearray()  # the open chunk's records
         self._index: dict[int, list[int]] = {}  # per channel: log_time, offset, log_time, offset, …
+        self._adders: dict[int, Callable[[int, int, int, bytes], None]] = {}  # per channel, see appender
         self._last_cut = time.monotonic()
         from mcap.records import Header
 
@@ -385,27 +386,26 @@ class McapSink:
         self._channels.append(rec)
         self._channel_counts[cid] = 0
         self._index[cid] = []
+        self._adders[cid] = self._make_adder(cid)
         self._write(_record(rec))
         return cid
 
     def add_message(self, channel_id: int, log_time: int, publish_time: int, sequence: int,
                     data: bytes) -> None:
-        buf = self._buf
-        idx = self._index.get(channel_id)
-        if idx is None:
+        add = self._adders.get(channel_id)
+        if add is None:
             raise ValueError(f"channel {channel_id}: not added to this file")
-        idx.append(log_time)
-        idx.append(len(buf))
-        buf += _MSG.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time,
-                         publish_time)
-        buf += data
-        if len(buf) >= self._chunk_bytes or time.monotonic() - self._last_cut >= self._flush_interval:
+        add(log_time, publish_time, sequence, data)
+        if time.monotonic() - self._last_cut >= self._flush_interval:
             self.flush()
 
     def appender(self, channel_id: int) -> Callable[[int, int, int, bytes], None]:
         """A fast :meth:`add_message` for one channel, ``add(log_time, publish_time, sequence, data)``:
         it cuts the chunk on size only, so its user calls :meth:`tick` now and then (once per loop
         iteration) to keep the flush-interval promise."""
+        return self._adders[channel_id]
+
+    def _make_adder(self, channel_id: int) -> Callable[[int, int, int, bytes], None]:
         buf, idx = self._buf, self._index[channel_id]
         pack, limit, flush = _MSG.pack, self._chunk_bytes, self.flush
         extend_idx, extend = idx.extend, buf.extend

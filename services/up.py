@@ -286,6 +286,21 @@ def _module_exists(name: str) -> bool:
         return False
 
 
+def byte_compile() -> None:
+    """Cache the bytecode of shipsync's own packages (only files changed since the last time).
+
+    The launcher starts about ten Python processes that import the same modules; without cached
+    bytecode (a fresh checkout, or ``PYTHONDONTWRITEBYTECODE`` set, which stops each process from
+    writing its own) every one of them compiles them again, ~50 ms of CPU each at start-up. A tree
+    that cannot be written is simply not cached."""
+    import compileall
+
+    for pkg in ("shared", "services", "viewer"):
+        spec = importlib.util.find_spec(pkg)
+        for where in (spec.submodule_search_locations or []) if spec is not None else []:
+            compileall.compile_dir(where, maxlevels=0, quiet=2)
+
+
 def _default_viewer() -> str:
     return "spawn" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else "save"
 
@@ -384,6 +399,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"--out {out}: cannot create the folder: {exc.strerror or exc}") from None
     mine, kid_args = _buses(bus_options(args, service=LAUNCHER))
+    byte_compile()
     launcher = Launcher(args, sc, run_id, out)
     launcher.children = _plan(args, sc, out, kid_args)
     stop = StopFlag()
@@ -412,6 +428,7 @@ def run(args: argparse.Namespace) -> int:
         first_step_s: float | None = None
         alive_s: float | None = None
         run_start = time.monotonic()
+        announcer: threading.Thread | None = None
         try:
             _wait_alive(launcher, alive, stop, args.alive_timeout)
             if stop:
@@ -420,16 +437,11 @@ def run(args: argparse.Namespace) -> int:
             launcher.say(f"all {len(launcher.children)} services alive after {alive_s:.2f} s")
             run_start = time.monotonic()
             if args.clock == "realtime":
-                from shared.lockstep import ClockOptions, announce_start
-
-                # let the newest subscriptions' routes settle (see shared.lockstep), then start soon
-                defaults = ClockOptions(last_tick=0, dt=sc.dt)
-                if stop.wait(defaults.settle_s):
-                    raise KeyboardInterrupt
-                writer = Writer(session, run_id)
-                # the launcher stands in for the clock here, so it signs as the clock
-                announce_start(writer, time.time_ns() + round(defaults.start_delay_s * 1e9), "clock")
-                writer.close()
+                # the launcher stands in for the clock here, so it signs as the clock; on a thread, so
+                # that the first states are timed (and a death noticed) while the announcement repeats
+                announcer = threading.Thread(target=_announce, args=(session, run_id, sc.dt, stop),
+                                             name="announce-start", daemon=True)
+                announcer.start()
             dt = sc.dt
             finished_at: float | None = None
             while True:
@@ -485,6 +497,8 @@ def run(args: argparse.Namespace) -> int:
             launcher.say(f"stopping ({'signal ' + signal.Signals(stop.signum).name if stop.signum else 'interrupted'})")
             code = 128 + (stop.signum or signal.SIGINT)
         finally:
+            if announcer is not None:
+                announcer.join(timeout=1.0)  # ends by itself a moment after tick 0
             for problem in launcher.shutdown():
                 launcher.say(f"error: {problem}")
                 code = code or 1
@@ -496,6 +510,17 @@ def run(args: argparse.Namespace) -> int:
                    "exit": {c.name: c.exit_code for c in launcher.children}}
             (out / "bus.json").write_text(json.dumps(bus, indent=1) + "\n", encoding="utf-8")
     return code
+
+
+def _announce(session: Any, run_id: str, dt: float, stop: StopFlag) -> None:
+    """Real time: announce the start (repeatedly, see :func:`shared.lockstep.start_realtime`)."""
+    from shared.lockstep import ClockOptions, start_realtime
+
+    writer = Writer(session, run_id)
+    try:
+        start_realtime(writer, ClockOptions(last_tick=0, dt=dt), stop)
+    finally:
+        writer.close()
 
 
 def _check_deaths(launcher: Launcher) -> None:

@@ -64,6 +64,7 @@ if TYPE_CHECKING:
 MODES: tuple[str, ...] = ("peer", "client", "router")
 DEFAULT_PORT = 7447
 DEFAULT_RUN_ID = "default"
+SCOUTING_DELAY_MS = 50  # see zenoh_config
 HEADER = struct.Struct("<qqq")  # seq, k (tick of the put), epoch_ns (real time: wall ns of tick 0)
 ENV_USER = "SHIPSYNC_ZENOH_USER"
 ENV_PASSWORD_FILE = "SHIPSYNC_ZENOH_PASSWORD_FILE"
@@ -167,6 +168,11 @@ def zenoh_config(opts: BusOptions) -> zenoh.Config:
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+        # session open waits (up to this long) for the links to the peers gossip told it about; by
+        # default 500 ms, which a link that loses a connect race at start-up waits out in full. What
+        # is put before a link is up is covered: lockstep waits for every token, real time repeats
+        # its start (shared.lockstep)
+        conf.insert_json5("scouting/delay", str(SCOUTING_DELAY_MS))
         conf.insert_json5("listen/exit_on_failure", "false")
     try:
         if opts.mode or not opts.config:

@@ -18,7 +18,10 @@ trip plus the work. Data and acks travel on different links, which is why the ex
 
 Real time has no clock process in the loop; the start master (the launcher, or ``shipsync-clock
 --clock realtime``) waits for every service to be alive and announces the run's epoch, the wall time
-of tick 0, with :func:`announce_start`.
+of tick 0, with :func:`start_realtime`: at once, and again every few ms until a moment after tick 0.
+A put made just after a subscriber appeared can be lost while zenoh settles the route; lockstep waits
+that out (``settle_s``) because it may lose nothing, real time repeats the announcement instead, which
+costs no start-up time. A service keeps the first epoch it sees (any message's bus header carries it).
 """
 
 from __future__ import annotations
@@ -45,17 +48,33 @@ class ClockOptions:
     ack_timeout_s: float = 30.0             # longest wait for a tick's acknowledgements
     max_speed: float = 0.0                  # lockstep pacing, sim s per wall s (0 = as fast as it goes)
     health_every: int = 10
-    start_delay_s: float = 0.1              # real time: epoch = when all are alive and settled + this
-    settle_s: float = 0.2                   # after everyone is alive, before tick 0 / the start (see below)
+    start_delay_s: float = 0.05             # real time: epoch = when all are alive + this
+    settle_s: float = 0.2                   # lockstep: after everyone is alive, before tick 0 (see below)
+    announce_every_s: float = 0.01          # real time: the start announcement's repeat period …
+    announce_after_s: float = 0.2           # … until this long after tick 0
     relevant: frozenset[str] | None = None  # keys stepped services read; other puts are not expected
     rejoin_timeout_s: float = 0.0           # > 0: a stepped service that goes away may come back (a
     #                                         restart) within this long; the clock re-puts its tick
 
 
-def announce_start(writer: Writer, epoch_ns: int, source: str) -> None:
+def announce_start(writer: Writer, epoch_ns: int, source: str, seq: int = 0) -> None:
     """Real time: tell every service that tick 0 falls at wall time ``epoch_ns`` (see :mod:`shared.bus`)."""
     writer.epoch_ns = epoch_ns
-    writer.control(TICK, Tick(0.0, source, 0, 0), 0)
+    writer.control(TICK, Tick(0.0, source, seq, 0), 0)
+
+
+def start_realtime(writer: Writer, opts: ClockOptions, stop: StopFlag, source: str = "clock") -> int:
+    """Real time: announce tick 0 at ``start_delay_s`` from now, and the same epoch again every
+    ``announce_every_s`` (next sequence number) until ``announce_after_s`` past it or ``stop``.
+    Returns the epoch (Unix ns)."""
+    epoch_ns = time.time_ns() + round(opts.start_delay_s * 1e9)
+    until_ns = epoch_ns + round(opts.announce_after_s * 1e9)
+    seq = 0
+    while True:
+        announce_start(writer, epoch_ns, source, seq)
+        seq += 1
+        if time.time_ns() >= until_ns or stop.wait(opts.announce_every_s):
+            return epoch_ns
 
 
 class Clock:
@@ -261,12 +280,11 @@ class Clock:
             try:
                 with stop_on_signals(self.stop):
                     self._wait_alive(alive, tuple(dict.fromkeys((*o.stepped, *o.wait_for))))
-                    if self.stop or self.stop.wait(o.settle_s):
+                    if self.stop:
                         return 0
-                    epoch_ns = time.time_ns() + round(o.start_delay_s * 1e9)
-                    announce_start(writer, epoch_ns, "clock")
+                    epoch_ns = start_realtime(writer, o, self.stop)
                     self.log(f"clock: real-time run starts at {epoch_ns / 1e9:.3f}")
-                    self.stop.wait(o.start_delay_s + duration_s / speed + 0.5)
+                    self.stop.wait(max(0.0, (epoch_ns - time.time_ns()) / 1e9) + duration_s / speed + 0.5)
                     return 0
             finally:
                 token.undeclare()

@@ -17,9 +17,9 @@ from typing import Any
 
 import pytest
 
-from shared.bus import BusOptions, Reader, open_session
+from shared.bus import BusOptions, Reader, Writer, open_session
 from shared.contract import Command, ShipState
-from shared.lockstep import Clock, ClockOptions
+from shared.lockstep import Clock, ClockOptions, start_realtime
 from shared.runtime import LockstepError, LoopOptions, StopFlag, run_service
 
 pytestmark = pytest.mark.timeout(90)
@@ -150,3 +150,41 @@ def test_a_service_that_dies_stops_the_clock_naming_it() -> None:
     err = results["clock"]
     assert isinstance(err, LockstepError) and "plant-main" in str(err) and "tick 12" in str(err)
     assert len(xs) == 12  # ticks 0-11 were stepped and published, nothing after
+
+
+def test_a_realtime_start_is_announced_again_so_a_late_subscriber_learns_it_before_tick_0() -> None:
+    """The start master announces the same epoch repeatedly (next seq each time) until after tick 0: a
+    subscriber that appears after the first announcement still gets the epoch before tick 0."""
+    port = free_port()
+    run = f"st{port}"
+    hub = (f"tcp/127.0.0.1:{port}",)
+    opts = ClockOptions(last_tick=0, dt=DT, start_delay_s=0.4, announce_every_s=0.02, announce_after_s=0.1)
+    early: list[tuple[int, int, int]] = []  # seq, epoch, wall arrival (ns)
+    late: list[tuple[int, int, int]] = []
+    with open_session(BusOptions(run_id=run, listen=hub)) as master, \
+            open_session(BusOptions(run_id=run, connect=hub)) as listener:
+        def collect(into: list[tuple[int, int, int]]) -> Callable[[str, Any], None]:
+            def on(suffix: str, sample: Any) -> None:
+                r = readers[id(into)].decode(suffix, sample)
+                assert r.msg is not None and r.msg.k == 0
+                into.append((r.seq, r.epoch_ns, time.time_ns()))
+            return on
+
+        readers: dict[int, Reader] = {}
+        readers[id(early)] = Reader(listener, run, ("clock/tick",), handler=collect(early))
+        time.sleep(0.3)  # the route to the early subscriber settles
+        writer = Writer(master, run)
+        result: dict[str, Any] = {}
+        t = run_in_thread(lambda: start_realtime(writer, opts, StopFlag()), result, "epoch")
+        time.sleep(0.1)  # a subscriber that appears after the first announcements
+        readers[id(late)] = Reader(listener, run, ("clock/tick",), handler=collect(late))
+        t.join(timeout=10)
+        time.sleep(0.1)
+        writer.close()
+    epoch = result["epoch"]
+    assert isinstance(epoch, int)
+    n = round((opts.start_delay_s + opts.announce_after_s) / opts.announce_every_s)
+    assert [s for s, _, _ in early] == list(range(len(early))) and len(early) >= n // 2
+    assert {e for _, e, _ in early} == {e for _, e, _ in late} == {epoch}  # one epoch, every time
+    assert late and late[0][0] > 0 and late[0][2] < epoch  # joined late, still told before tick 0
+    assert early[-1][2] >= epoch + opts.announce_after_s * 1e9 - opts.announce_every_s * 2e9  # until after

@@ -29,9 +29,7 @@ from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from shared.bus import (
     TEARDOWN_S,
@@ -49,6 +47,9 @@ from shared.contract import HEALTH, SERVICES, Health
 from shared.errors import UserError
 from shared.runtime import StopFlag, exit_with_parent, stop_on_signals
 from viewer.rr_out import MODES, Sink, ViewerError, default_mode, has_display
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SERVICE = "viewer"
 SUBSCRIBED: tuple[str, ...] = (
@@ -125,6 +126,8 @@ class Bridge:
         self.counts.batches += 1
         if self.rec is None:
             return 0
+        import numpy as np
+
         # wall_time of a row: when the data for that sim time arrived (interpolated within the batch)
         order = np.argsort(stamps, kind="stable")
         xs = np.asarray(stamps, dtype=np.float64)[order]
@@ -165,7 +168,6 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
 
     if opts.viewer not in MODES:
         raise UserError(f"--viewer {opts.viewer!r}: expected one of {', '.join(MODES)}")
-    station = _station(opts.scenario)
     rec, sink = None, Sink("none")
     stopper = stop if stop is not None else StopFlag()
     session = reader = writer = token = None
@@ -186,7 +188,7 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
                                      spawn_port=opts.spawn_port)
             except (ViewerError, OSError) as exc:
                 raise UserError(f"--viewer {opts.viewer}: {exc}") from None
-        bridge = Bridge(rec, station)
+        bridge = Bridge(rec, _station(opts.scenario))
         if on_ready is not None:
             on_ready(sink)
         try:

@@ -18,11 +18,12 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:  # numpy (and the mapping) load with the first rows: the bridge is alive before that
+    import numpy as np
 
-from viewer.mapping import Rows, Static
+    from viewer.mapping import Rows, Static
 
 APP_ID = "shipsync"
 TIMELINE = "sim_time"
@@ -65,6 +66,7 @@ def send_rows(rec: Any, rows: Iterable[Rows], *,
               wall_of: Callable[[np.ndarray], np.ndarray] | None = None) -> int:
     """One ``send_columns`` per :class:`Rows` on ``sim_time``; with ``wall_of`` (sim s → wall ns) also on
     ``wall_time``. Returns the number of rows sent."""
+    import numpy as np
     import rerun as rr
 
     n = 0

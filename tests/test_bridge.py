@@ -261,3 +261,13 @@ def test_help_and_bad_arguments(tmp_path: Path) -> None:
     p = subprocess.run([PY, "-m", "viewer.bridge", "--viewer", "spawn"], capture_output=True, text=True,
                        timeout=30, cwd=REPO, env=env)
     assert p.returncode == 2 and "no display" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+def test_the_bridge_module_loads_without_numpy_or_rerun() -> None:
+    """The bridge declares itself alive before it loads numpy and rerun (the longest start-up of any
+    process): its module and the sink helpers it needs by then must not pull them in."""
+    code = ("import sys\nimport viewer.bridge, viewer.rr_out\n"
+            "print(sorted(m for m in ('numpy', 'rerun', 'viewer.mapping') if m in sys.modules))\n")
+    p = subprocess.run([PY, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]"

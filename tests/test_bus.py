@@ -16,6 +16,7 @@ import pytest
 
 from shared.bus import (
     HEADER,
+    SCOUTING_DELAY_MS,
     AliveWatcher,
     BusError,
     BusOptions,
@@ -104,6 +105,8 @@ def test_default_config_is_peer_on_loopback_without_multicast() -> None:
     connect = json.loads(conf.get_json("connect/endpoints"))
     assert listen and all(e.startswith("tcp/127.0.0.1:") for e in listen)
     assert connect == ["tcp/127.0.0.1:7447"]
+    # session open waits at most this long for links to gossiped peers (zenoh's own default: 500 ms)
+    assert json.loads(conf.get_json("scouting/delay")) == SCOUTING_DELAY_MS < 500
 
 
 def test_explicit_endpoints_mode_and_config_file(tmp_path: Path) -> None:

@@ -313,3 +313,25 @@ def test_a_listener_that_will_not_stop_is_killed_and_reported(tmp_path: Path) ->
     assert any(p.startswith("logger did not stop when asked and was killed") and "shipsync recover" in p
                for p in problems), problems
     assert any(p.startswith("viewer failed on shutdown") for p in problems), problems
+
+
+def test_byte_compile_caches_every_module_of_the_project_fresh() -> None:
+    """Before it starts ten interpreters the launcher caches the bytecode of shared/, services/ and
+    viewer/ (with PYTHONDONTWRITEBYTECODE no process would, and each would compile every module)."""
+    import importlib.util
+
+    from services.up import byte_compile
+
+    sources = [p for pkg in ("shared", "services", "viewer") for p in (Path(__file__).parent.parent / pkg).glob("*.py")]
+    assert len(sources) > 20
+    for src in sources:  # whatever an earlier import cached goes: what is there next is byte_compile's
+        Path(importlib.util.cache_from_source(str(src))).unlink(missing_ok=True)
+    byte_compile()
+    for src in sources:
+        cached = Path(importlib.util.cache_from_source(str(src)))
+        assert cached.is_file(), src
+        # a timestamp pyc records the source's mtime and size: it is the current source's
+        header = cached.read_bytes()[8:16]
+        st = src.stat()
+        assert int.from_bytes(header[:4], "little") == int(st.st_mtime) & 0xFFFFFFFF, src
+        assert int.from_bytes(header[4:], "little") == st.st_size & 0xFFFFFFFF, src

@@ -16,6 +16,9 @@
 real-time configuration (``--rt-priority 10 --spin-us 200``: SCHED_FIFO, and the last 200 µs before each
 deadline spent spinning rather than in a sleep whose wake-up latency is the jitter); 500 Hz in the latter.
 The lockstep runs' CPU time (all processes) gives ``cpu_floor``: the shortest tick this machine could run.
+Beside each real-time run a probe process (``--probe``) wakes every millisecond with the services'
+scheduling policy and records the wake-ups over 2 ms late: stalls of the machine. The services' overruns,
+grouped into events across services, are matched against them (``stalls``).
 
 ``python -m benchmarks.bench_bus [--quick] [--pairs N] [--rt-seconds S] [--rt-priority N]`` prints one
 JSON object. The same file is the echo process (``--pong``).
@@ -190,12 +193,71 @@ def steal_ms() -> float | None:
         return None
 
 
+STALL_MS = 2.0  # a probe wake-up this late is a stall of the machine (its sleeps wake within ~0.3 ms)
+
+
+def probe(seconds: float, rt_priority: int, out: str) -> int:
+    """A process that does nothing but wake every millisecond on absolute deadlines, with the services'
+    scheduling policy: its wake-ups later than :data:`STALL_MS` are stalls of the machine (hypervisor,
+    kernel), which no loop of shipsync's could have caused. Writes ``{"stalls": [[start_ns, end_ns]],
+    "wakeups": n}`` (wall clock) to ``out``."""
+    from shared.runtime import tune_process
+
+    tune_process(rt_priority)
+    period = 1_000_000
+    t0 = time.monotonic_ns()
+    end = t0 + round(seconds * 1e9)
+    stalls: list[list[int]] = []
+    k = wakeups = 0
+    while (deadline := t0 + (k + 1) * period) < end:
+        left = deadline - time.monotonic_ns()
+        if left > 0:
+            time.sleep(left / 1e9)
+        woke = time.monotonic_ns()
+        wakeups += 1
+        if woke - deadline > STALL_MS * 1e6:
+            now = time.time_ns()
+            stalls.append([now - (woke - deadline), now])
+        k = max(k + 1, (woke - t0) // period)  # deadlines missed in a stall are skipped, not made up
+    Path(out).write_text(json.dumps({"stalls": stalls, "wakeups": wakeups}), encoding="utf-8")
+    return 0
+
+
+def stall_events(services: dict[str, Any], stalls: list[list[int]], period_s: float) -> dict[str, Any]:
+    """Every service's overruns (wall times) grouped into events (marks within 50 ms of each other), and
+    the events that fall in or just after a stall the probe saw (up to two periods + 5 ms after its end,
+    the time a service takes to finish the late step and catch up)."""
+    marks = sorted((t, name) for name, v in services.items() for t in v.get("overrun_at_ns", []))
+    events: list[list[tuple[int, str]]] = []
+    for t, name in marks:
+        if events and t - events[-1][-1][0] < 50e6:
+            events[-1].append((t, name))
+        else:
+            events.append([(t, name)])
+    tail = 2 * period_s * 1e9 + 5e6
+    seen = [ev for ev in events if any(a <= ev[0][0] <= b + tail for a, b in stalls)]
+    return {"overrun_events": len(events),
+            "services_per_event": [len({n for _, n in ev}) for ev in events],
+            "events_in_probe_stalls": len(seen),
+            "probe_stalls": len(stalls),
+            "probe_stall_max_ms": max(((b - a) / 1e6 for a, b in stalls), default=0.0)}
+
+
 def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_us: float) -> dict[str, Any]:
     extra = ["--rt-priority", str(rt_priority)] if rt_priority else []
     extra += ["--spin-us", f"{spin_us:g}"] if spin_us else []
     s0 = steal_ms()
-    bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}-{rt_priority}-{spin_us:g}", extra)
+    probe_out = tmp / f"probe-{hz:g}-{rt_priority}.json"
+    # the probe outlasts the run (start-up and shut-down take a second or two)
+    watcher = subprocess.Popen([PY, "-m", "benchmarks.bench_bus", "--probe", "--seconds", repr(seconds + 4.0),
+                                "--rt-priority", str(rt_priority), "--out", str(probe_out)], cwd=ROOT)
+    try:
+        bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}-{rt_priority}-{spin_us:g}",
+                     extra)
+    finally:
+        watcher.wait(timeout=seconds + 60)
     s1 = steal_ms()
+    stalls = json.loads(probe_out.read_text(encoding="utf-8"))["stalls"] if watcher.returncode == 0 else []
     services = bus["services"]
     per = {s: {k: v[k] for k in ("steps", "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "overruns",
                                  "input_wait_p50_ms", "input_wait_p99_ms")}
@@ -211,6 +273,7 @@ def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_u
         "rt_priority": rt_priority, "spin_us": spin_us, "command": bus["command"],
         # machine-wide stalls (every service overruns in the same period) show up here, not in shipsync
         "steal_ms": None if s0 is None or s1 is None else s1 - s0,
+        "stalls": stall_events(services, stalls, 1.0 / hz) if watcher.returncode == 0 else None,
     }
 
 
@@ -227,12 +290,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spin-us", type=float, default=200.0,
                     help="real-time configuration: deadline spin of the services, µs (default 200)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--seconds", type=float, default=0.0, help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--hub", help=argparse.SUPPRESS)
     ap.add_argument("--run-id", help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.pong:
         return pong(a.hub, a.run_id, a.index)
+    if a.probe:
+        return probe(a.seconds, a.rt_priority, a.out)
     if a.quick:
         a.pairs, a.rounds, a.lockstep_duration, a.rt_seconds, a.rt500_seconds = 1, 500, 30.0, 10.0, 5.0
     result: dict[str, Any] = {"pairs": []}

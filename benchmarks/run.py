@@ -27,7 +27,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from benchmarks import ROOT
+from benchmarks import ROOT, median
 
 RESULTS = ROOT / "runs" / "bench" / "results.json"
 
@@ -428,6 +428,16 @@ def render_bus(d: dict[str, Any]) -> Section:
         s.body += table(["service", "steps", "jitter p50 ms", "jitter p99 ms", "jitter max ms", "overruns"], [
             [svc, f3(v["steps"]), f3(v["jitter_p50_ms"]), f3(v["jitter_p99_ms"]), f3(v["jitter_max_ms"]),
              f3(v["overruns"])] for svc, v in rt["services"].items()])
+        st = rt.get("stalls")
+        if st is not None:
+            per = st["services_per_event"]
+            s.body += [f"Overruns by event (every service's overruns within 50 ms of each other): "
+                       f"{f3(rt['overruns_total'])} overruns in {f3(st['overrun_events'])} events"
+                       + (f", {f3(median(per))} services per event (median; {max(per)} at most)" if per else "")
+                       + f"; {f3(st['events_in_probe_stalls'])} of the events fall in or just after a stall "
+                       f"of the probe, a process that does nothing but wake every millisecond with the services' "
+                       f"scheduling policy: it saw {f3(st['probe_stalls'])} wake-ups over 2 ms late, the longest "
+                       f"{f3(st['probe_stall_max_ms'], 'ms')}.", ""]
         j, lp, ov = num(rt["jitter_p99_ms_worst"]), num(lat["latency_p99_ms"]), rt["overruns_total"]
         s.figures.append(Figure(f"real time {label}, period jitter p99 (worst service)", f3(j, "ms"),
                                 "≤ 0.5 ms" if gated else "(reported)",

@@ -22,6 +22,10 @@ of tick 0, with :func:`start_realtime`: at once, and again every few ms until a 
 A put made just after a subscriber appeared can be lost while zenoh settles the route; lockstep waits
 that out (``settle_s``) because it may lose nothing, real time repeats the announcement instead, which
 costs no start-up time. A service keeps the first epoch it sees (any message's bus header carries it).
+Tick 0 falls ``start_delay_s`` = 0.15 s after everyone is alive: a session's open stops waiting for its
+links to the peers gossip reports after 50 ms (:data:`shared.bus.SCOUTING_DELAY_MS`), and the links still
+opening then keep every process busy for about 0.15 s; at 100 Hz a tick 0 within that time overran in
+every service (1–4 overruns each, 10 s runs), one 0.15 s after everyone is alive in none.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ class ClockOptions:
     ack_timeout_s: float = 30.0             # longest wait for a tick's acknowledgements
     max_speed: float = 0.0                  # lockstep pacing, sim s per wall s (0 = as fast as it goes)
     health_every: int = 10
-    start_delay_s: float = 0.05             # real time: epoch = when all are alive + this
+    start_delay_s: float = 0.15             # real time: epoch = when all are alive + this (see below)
     settle_s: float = 0.2                   # lockstep: after everyone is alive, before tick 0 (see below)
     announce_every_s: float = 0.01          # real time: the start announcement's repeat period …
     announce_after_s: float = 0.2           # … until this long after tick 0

@@ -126,6 +126,9 @@ def percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[i]
 
 
+MAX_MARKS = 10_000  # overrun times kept per run
+
+
 @dataclass
 class Stats:
     """Jitter (wake lateness), overruns and latency: per health window and over the whole run."""
@@ -137,6 +140,7 @@ class Stats:
     window_latency: list[float] = field(default_factory=list)
     steps: int = 0
     overruns: int = 0
+    overrun_at_ns: list[int] = field(default_factory=list)  # wall times (Unix ns), the first MAX_MARKS
     window_steps: int = 0
     window_start_ns: int = 0
     started_ns: int = 0
@@ -147,6 +151,13 @@ class Stats:
         if lateness_ms is not None:
             self.lateness_ms.append(lateness_ms)
             self.window_lateness.append(lateness_ms)
+
+    def overrun(self) -> None:
+        """A step that ended after the next deadline; when, so that stalls every process saw at once can
+        be told from the loop's own (benchmarks.bench_bus matches them across services)."""
+        self.overruns += 1
+        if len(self.overrun_at_ns) < MAX_MARKS:
+            self.overrun_at_ns.append(time.time_ns())
 
     def latency(self, ms: float) -> None:
         self.latency_ms.append(ms)
@@ -164,7 +175,7 @@ class Stats:
         late, lat, wait = sorted(self.lateness_ms), sorted(self.latency_ms), sorted(self.input_wait_ms)
         return {
             "input_wait_p50_ms": percentile(wait, 50), "input_wait_p99_ms": percentile(wait, 99),
-            "steps": self.steps, "overruns": self.overruns,
+            "steps": self.steps, "overruns": self.overruns, "overrun_at_ns": self.overrun_at_ns,
             "jitter_p50_ms": percentile(late, 50), "jitter_p99_ms": percentile(late, 99),
             "jitter_max_ms": late[-1] if late else 0.0,
             "latency_n": len(lat), "latency_p50_ms": percentile(lat, 50),
@@ -441,7 +452,7 @@ class ServiceLoop:
                 self.writer.take_puts()
             stats.step((woke - deadline) / 1e6)
             if time.monotonic_ns() > deadline + period_ns:
-                stats.overruns += 1
+                stats.overrun()
             k += 1
         self._finish()
         return 0

@@ -157,3 +157,29 @@ def test_epoch_is_taken_from_any_message(tmp_path: Path) -> None:
     assert result == [0]
     assert [k for k, _ in node.steps] == list(range(21))
     assert node.steps[0][1] >= epoch + default_phase_s("observer", 0.02) * 1e9 - 2e6
+
+
+def test_an_overrun_is_counted_with_its_wall_time(tmp_path: Path) -> None:
+    """A step that outlasts its period is an overrun, and the stats say when (so that a stall every
+    process saw at once can be told from a slow loop)."""
+
+    class Slow(Ticker):
+        def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+            out = super().step(k, inbox)
+            if k == 5:
+                time.sleep(0.06)  # three 20 ms periods
+            return out
+
+    node = Slow()
+    opts = LoopOptions(clock="realtime", tick_hz=50.0, last_tick=15, start_at=time.time() + 0.3,
+                       stats_path=str(tmp_path / "stats.json"))
+    port = free_port()
+    assert run_service(node, BusOptions(run_id=f"o{port}", listen=(f"tcp/127.0.0.1:{port}",)), opts,
+                       log=lambda _l: None) == 0
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    slow_at = dict(node.steps)[5]
+    assert stats["overruns"] >= 1 and len(stats["overrun_at_ns"]) == stats["overruns"]
+    marks = stats["overrun_at_ns"]
+    assert any(slow_at + 55e6 < t < slow_at + 200e6 for t in marks), (slow_at, marks)  # the slow step's
+    first, last = node.steps[0][1], node.steps[-1][1]
+    assert all(first < t < last + 100e6 for t in marks), (first, last, marks)  # others: load, in the run

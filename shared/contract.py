@@ -476,28 +476,35 @@ def encoder_for(kind: str) -> Callable[[Any], bytes]:
     return _encode_pose if kind == POSE_KIND else _encoder(kind)
 
 
+@cache
+def _decoder(kind: str) -> Any:
+    """Parsed protobuf message → dataclass, one straight-line function per kind (generated like
+    :func:`_encoder`): the fields in declaration order, Dof3 sub-messages as tuples, KeySeq lists as
+    lists. About 2× cheaper than walking ``dataclasses.fields`` per message."""
+    args: list[str] = []
+    for f in fields(MESSAGES[kind]):
+        k = _field_kind(str(f.type))
+        if k == "Dof3":
+            args.append(f"(p.{f.name}.x, p.{f.name}.y, p.{f.name}.yaw)")
+        elif k == "KeySeq[]":
+            args.append(f"[KeySeq(i.key, i.seq) for i in p.{f.name}]")
+        else:
+            args.append(f"p.{f.name}")
+    scope: dict[str, Any] = {"DC": MESSAGES[kind], "KeySeq": KeySeq}
+    exec(f"def dec(p):\n    return DC({', '.join(args)})", scope)  # from our own field names
+    return scope["dec"]
+
+
 def decode(kind: str, payload: bytes) -> Any:
     """Protobuf bytes → dataclass message. Raises :class:`ContractError` naming what is wrong."""
-    cls = proto_class(kind)
-    p = cls()
+    p = proto_class(kind)()
     try:
         p.ParseFromString(bytes(payload))
     except Exception as exc:  # protobuf raises DecodeError and, on some inputs, other errors
         raise ContractError(f"{kind}: payload of {len(payload)} bytes does not decode: {exc}") from None
     if kind == POSE_KIND:
         return p
-    dc = MESSAGES[kind]
-    kwargs: dict[str, Any] = {}
-    for f in fields(dc):
-        v = getattr(p, f.name)
-        t = str(f.type)
-        if t == "Vec3":
-            kwargs[f.name] = (v.x, v.y, v.yaw)
-        elif t == "list[KeySeq]":
-            kwargs[f.name] = [KeySeq(i.key, i.seq) for i in v]
-        else:
-            kwargs[f.name] = v
-    return dc(**kwargs)
+    return _decoder(kind)(p)
 
 
 def pose_msg(state: ShipState) -> PoseMsg:
@@ -524,12 +531,21 @@ def pose_of_values(stamp: float, x: float, y: float, yaw: float) -> Any:
     return p
 
 
+@cache
+def _finite_check(cls: type) -> Any:
+    """``m → bool``: every float field and every component of a Vec3 field finite (straight-line)."""
+    terms: list[str] = []
+    for f in fields(cls):
+        t = str(f.type)
+        if t == "float":
+            terms.append(f"isfinite(m.{f.name})")
+        elif t == "Vec3":
+            terms += [f"isfinite(m.{f.name}[{i}])" for i in range(3)]
+    scope: dict[str, Any] = {"isfinite": math.isfinite}
+    exec(f"def fin(m):\n    return {' and '.join(terms) or 'True'}", scope)  # from our own field names
+    return scope["fin"]
+
+
 def finite(msg: Any) -> bool:
     """True when every float in a message is finite (NaN/inf are rejected at the bus edge)."""
-    for f in fields(msg):
-        v = getattr(msg, f.name)
-        if isinstance(v, float) and not math.isfinite(v):
-            return False
-        if isinstance(v, tuple) and not all(math.isfinite(c) for c in v):
-            return False
-    return True
+    return bool(_finite_check(type(msg))(msg))

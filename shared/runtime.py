@@ -8,10 +8,11 @@ chain sensor → observer → controller → plant a fraction of a millisecond a
 (:func:`default_phase_s`), so a measurement reaches the thrusters within the same period; at its
 phase a service waits briefly (at most a quarter period, 5 ms) for this tick's message on an input
 produced earlier in the period (:func:`same_period_inputs`), so that a slow hop costs its own delay,
-not a period. It measures the lateness of every wake-up (jitter), counts overruns (a step that ends
-after the next deadline; missed ticks are stepped late, never skipped, so the dynamics keep their time
-base), and on plants the latency from measurement (``origin_ns`` stamped by the sensor, carried by
-observer and controller) to the moment the plant applies the thrust.
+not a period; the step then runs on the zenoh network thread as the last of them arrives. It measures
+the lateness of every wake-up (jitter), counts overruns (a step that ends after the next deadline;
+missed ticks are stepped late, never skipped, so the dynamics keep their time base), and on plants
+the latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and
+controller) to the moment the plant applies the thrust.
 
 Lockstep (see :mod:`shared.lockstep`). The service waits for ``Tick k``, then for every ``(key, seq)``
 of the tick's ``expect`` list on the keys it reads, steps on the messages put at ticks ``< k`` only
@@ -294,6 +295,9 @@ class ServiceLoop:
         self.k = 0
         self.epoch_ns = 0
         self.started = threading.Event()
+        self.armed: tuple[int, list[str]] | None = None  # tick k, inputs: the network thread steps k
+        self.stepped_k = -1                               # once they are all in
+        self.stepped_ns = 0
         # lockstep
         self.ticks: dict[int, Tick] = {}
         self.held: list[Received] = []
@@ -398,7 +402,20 @@ class ServiceLoop:
                 self.started.set()
             if suffix != TICK and r.msg is not None:
                 self._apply(r, self.k)
+                armed = self.armed
+                if armed is not None and all(self.inbox_k.get(s, -1) >= armed[0] for s in armed[1]):
+                    # the last awaited input: step right here rather than wake the main thread to do it
+                    # (one thread wake-up less per late hop, a tenth of a millisecond on a busy machine)
+                    self.armed = None
+                    self._step_realtime(armed[0])
                 self.arrival.notify_all()
+
+    def _step_realtime(self, k: int) -> None:
+        """Step tick ``k`` (lock held; main thread or network thread, whichever has the inputs first)."""
+        self.k = k
+        self._step(k)
+        self.writer.take_puts()
+        self.stepped_k, self.stepped_ns = k, time.monotonic_ns()
 
     def run_realtime(self) -> int:
         o = self.opts
@@ -439,17 +456,19 @@ class ServiceLoop:
                 pass  # the last ``spin_ns`` spent awake: a sleep's wake-up is late by its own latency
             with arrival:
                 need = [s for s in fresh if k % every == 0 or not s.startswith("meas/")] if wait_ns else []
-                if need:
+                if need and any(inbox_k.get(s, -1) < k for s in need):
+                    self.k, self.armed = k, (k, need)  # the network thread steps when the last one is in
                     until = woke + wait_ns
-                    while any(inbox_k.get(s, -1) < k for s in need):
+                    while self.stepped_k < k:
                         rest = until - time.monotonic_ns()
                         if rest <= 0:
                             break
                         arrival.wait(rest / 1e9)
-                    stats.input_wait_ms.append((time.monotonic_ns() - woke) / 1e6)
-                self.k = k
-                self._step(k)
-                self.writer.take_puts()
+                    self.armed = None
+                if self.stepped_k < k:  # inputs in at the phase, or the wait ran out: step on what is here
+                    self._step_realtime(k)
+                if need:
+                    stats.input_wait_ms.append((self.stepped_ns - woke) / 1e6)
             stats.step((woke - deadline) / 1e6)
             if time.monotonic_ns() > deadline + period_ns:
                 stats.overrun()

@@ -31,6 +31,7 @@ from shared.contract import (
     schema_name,
     suffix_of,
 )
+from tests.test_fuzz import _float_fields  # every float slot of a message
 
 SETTINGS = settings(max_examples=100, deadline=None)
 f64 = st.floats(allow_nan=False, allow_infinity=False)
@@ -162,3 +163,23 @@ def test_finite() -> None:
     assert finite(ok)
     assert not finite(ShipState(math.nan, "s", 1, "main", (1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))
     assert not finite(ShipState(1.0, "s", 1, "main", (1.0, math.inf, 3.0), (4.0, 5.0, 6.0)))
+
+
+@pytest.mark.parametrize("kind", sorted(MESSAGES))
+@given(data=st.data())
+@SETTINGS
+def test_finite_finds_any_non_finite_float(kind: str, data: st.DataObject) -> None:
+    msg = data.draw(message_of(kind))
+    assert finite(msg)
+    slots = _float_fields(msg)
+    if not slots:
+        return
+    name, i = data.draw(st.sampled_from(slots))
+    bad = data.draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+    if i is None:
+        setattr(msg, name, bad)
+    else:
+        v = list(getattr(msg, name))
+        v[i] = bad
+        setattr(msg, name, tuple(v))
+    assert not finite(msg)

@@ -183,3 +183,57 @@ def test_an_overrun_is_counted_with_its_wall_time(tmp_path: Path) -> None:
     assert any(slow_at + 55e6 < t < slow_at + 200e6 for t in marks), (slow_at, marks)  # the slow step's
     first, last = node.steps[0][1], node.steps[-1][1]
     assert all(first < t < last + 100e6 for t in marks), (first, last, marks)  # others: load, in the run
+
+
+def test_a_late_input_is_stepped_on_as_it_arrives(tmp_path: Path) -> None:
+    """At its phase a service with a same-period input waits for it; the step then runs on the zenoh
+    thread the moment it arrives (not after waking the loop), and if it never comes the loop steps on
+    what it has once the wait runs out."""
+
+    class Follower(Ticker):
+        service = "observer"
+        inputs = ("meas/main",)
+        outputs = ("est",)
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.seen: list[tuple[int, int, int, int]] = []  # k, wall ns, thread, input's seq
+
+        def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+            m = inbox.get("meas/main")
+            self.seen.append((k, time.time_ns(), threading.get_ident(), m.seq if m is not None else -1))
+            return []
+
+    port = free_port()
+    run = f"late{port}"
+    node = Follower()
+    hz, last, late_s, wait_s = 5.0, 5, 0.04, 0.08
+    skipped = 3  # no measurement at this tick
+    start = time.time() + 1.0
+    opts = LoopOptions(clock="realtime", tick_hz=hz, last_tick=last, start_at=start, fresh_wait_s=wait_s,
+                       stats_path=str(tmp_path / "stats.json"))
+    phase = default_phase_s("observer", 1 / hz)
+    put_at: dict[int, int] = {}
+    result: list[int] = []
+    with open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",))) as hub:
+        t = threading.Thread(target=lambda: result.append(run_service(
+            node, BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)), opts, log=lambda _l: None)))
+        t.start()
+        w = Writer(hub, run, epoch_ns=round(start * 1e9))
+        for k in range(last + 1):
+            time.sleep(max(0.0, start + k / hz + phase + late_s - time.time()))
+            if k != skipped:
+                put_at[k] = time.time_ns()
+                w.publish("meas/main", Measurement(k / hz, "sensor-main", k + 1, "main", (0.0, 0.0, 0.0)),
+                          k / hz, k)
+        t.join(timeout=20)
+    assert result == [0] and t.ident is not None
+    assert [s[0] for s in node.seen] == list(range(last + 1))
+    for k, wall, thread, seq in node.seen:
+        if k == skipped:  # the loop itself, after the whole wait, on the last tick's measurement
+            assert thread == t.ident and seq == k
+            assert wall >= (start + k / hz + phase + wait_s) * 1e9 - 2e6
+        else:  # the network thread, on this tick's measurement, once it is there
+            assert thread != t.ident and seq == k + 1 and wall >= put_at[k], k
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert stats["input_wait_p50_ms"] >= late_s * 1e3 - 2

@@ -20,8 +20,8 @@ Beside each real-time run a probe process (``--probe``) wakes every millisecond 
 scheduling policy and records the wake-ups over 2 ms late: stalls of the machine. The services' overruns,
 grouped into events across services, are matched against them (``stalls``).
 
-``python -m benchmarks.bench_bus [--quick] [--pairs N] [--rt-seconds S] [--rt-priority N]`` prints one
-JSON object. The same file is the echo process (``--pong``).
+``python -m benchmarks.bench_bus [--quick] [--pairs N] [--rt-seconds S] [--rt-defaults-seconds S]
+[--rt-priority N]`` prints one JSON object. The same file is the echo process (``--pong``).
 """
 
 from __future__ import annotations
@@ -283,7 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=5, help="interleaved (ping-pong, lockstep) pairs (default 5)")
     ap.add_argument("--rounds", type=int, default=2000, help="round trips per ping-pong (default 2000)")
     ap.add_argument("--lockstep-duration", type=float, default=120.0, help="sim seconds per lockstep run")
-    ap.add_argument("--rt-seconds", type=float, default=600.0, help="real time at 100 Hz, seconds (default 600)")
+    ap.add_argument("--rt-seconds", type=float, default=600.0,
+                    help="real time at 100 Hz, real-time configuration, seconds (default 600: the issue's 10 min)")
+    ap.add_argument("--rt-defaults-seconds", type=float, default=60.0,
+                    help="real time at 100 Hz with the defaults (no privileges), seconds (default 60)")
     ap.add_argument("--rt500-seconds", type=float, default=60.0, help="real time at 500 Hz, seconds (default 60)")
     ap.add_argument("--rt-priority", type=int, default=10,
                     help="real-time configuration: SCHED_FIFO priority of the services (default 10)")
@@ -303,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         return probe(a.seconds, a.rt_priority, a.out)
     if a.quick:
         a.pairs, a.rounds, a.lockstep_duration, a.rt_seconds, a.rt500_seconds = 1, 500, 30.0, 10.0, 5.0
+        a.rt_defaults_seconds = 10.0
     result: dict[str, Any] = {"pairs": []}
     with tempfile.TemporaryDirectory(prefix="bench-bus-") as d:
         tmp = Path(d)
@@ -333,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         result["realtime"] = {}
         # the default (no privileges) and the real-time configuration a control deployment would use
         rt = (a.rt_priority, a.spin_us)
-        for name, hz, secs, (prio, spin) in (("100hz", 100.0, a.rt_seconds, (0, 0.0)),
+        for name, hz, secs, (prio, spin) in (("100hz", 100.0, a.rt_defaults_seconds, (0, 0.0)),
                                              ("100hz-rt", 100.0, a.rt_seconds, rt),
                                              ("500hz-rt", 500.0, a.rt500_seconds, rt)):
             log(f"bench_bus: real time at {hz:g} Hz for {secs:g} s (rt priority {prio}, spin {spin:g} µs)")

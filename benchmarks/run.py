@@ -43,13 +43,13 @@ class Bench:
 
 BENCHES: tuple[Bench, ...] = (
     Bench("sim", "bench_sim", "In one process: `shipsync sim`", 600),
-    # 60 s of real time at 100 Hz (the 10 minutes would take half the budget on its own)
-    Bench("bus", "bench_bus", "The bus limit, lockstep and real time", 900, ("--rt-seconds", "60")),
+    # the real-time configuration at 100 Hz for the 10 minutes; the defaults for 60 s (reported only)
+    Bench("bus", "bench_bus", "The bus limit, lockstep and real time", 1500),
     Bench("dora", "bench_dora", "The peer: dora-rs, and start-up", 900),
     Bench("logging", "bench_logging", "Logging and replay", 600),
     Bench("view", "bench_view", "Viewing a recording", 600),
 )
-BUDGET_S = 20 * 60
+BUDGET_S = 30 * 60
 
 
 # --------------------------------------------------------------------------------------------
@@ -546,7 +546,7 @@ def render(results: dict[str, Any]) -> str:
         "## Machine", "",
         f"- date: {results['date']}",
         f"- command: `{results['command']}` ({f3(results['wall_s'], 's')} in all"
-        f"{'' if results['wall_s'] <= BUDGET_S else ', over the 20-minute budget'})",
+        f"{'' if results['wall_s'] <= BUDGET_S else ', over the 30-minute budget'})",
         f"- CPU: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), {m['memory_gib']} GiB memory",
         f"- OS: {m['os']}; Python {m['python']}",
         "- packages: " + ", ".join(f"{k} {v}" for k, v in m["packages"].items()),

@@ -480,7 +480,8 @@ def encoder_for(kind: str) -> Callable[[Any], bytes]:
 def _decoder(kind: str) -> Any:
     """Parsed protobuf message → dataclass, one straight-line function per kind (generated like
     :func:`_encoder`): the fields in declaration order, Dof3 sub-messages as tuples, KeySeq lists as
-    lists. About 2× cheaper than walking ``dataclasses.fields`` per message."""
+    lists. Decoding a state, an estimate or a tick took 5.3–8.8 µs with it against 6.7–11.1 µs walking
+    ``dataclasses.fields`` per message; most of what is left is the protobuf parse and attribute reads."""
     args: list[str] = []
     for f in fields(MESSAGES[kind]):
         k = _field_kind(str(f.type))

@@ -407,7 +407,10 @@ class ServiceLoop:
                     # the last awaited input: step right here rather than wake the main thread to do it
                     # (one thread wake-up less per late hop, a tenth of a millisecond on a busy machine)
                     self.armed = None
-                    self._step_realtime(armed[0])
+                    try:
+                        self._step_realtime(armed[0])
+                    except Exception as exc:  # handed to the loop, which re-raises it
+                        self.error, self.stepped_k = exc, armed[0]
                 self.arrival.notify_all()
 
     def _step_realtime(self, k: int) -> None:
@@ -465,6 +468,8 @@ class ServiceLoop:
                             break
                         arrival.wait(rest / 1e9)
                     self.armed = None
+                    if self.error is not None:
+                        raise self.error
                 if self.stepped_k < k:  # inputs in at the phase, or the wait ran out: step on what is here
                     self._step_realtime(k)
                 if need:

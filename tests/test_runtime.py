@@ -185,55 +185,94 @@ def test_an_overrun_is_counted_with_its_wall_time(tmp_path: Path) -> None:
     assert all(first < t < last + 100e6 for t in marks), (first, last, marks)  # others: load, in the run
 
 
-def test_a_late_input_is_stepped_on_as_it_arrives(tmp_path: Path) -> None:
-    """At its phase a service with a same-period input waits for it; the step then runs on the zenoh
-    thread the moment it arrives (not after waking the loop), and if it never comes the loop steps on
-    what it has once the wait runs out."""
+class Follower(Ticker):
+    """An observer-like node with one same-period input: records who stepped it, on which message."""
 
-    class Follower(Ticker):
-        service = "observer"
-        inputs = ("meas/main",)
-        outputs = ("est",)
+    service = "observer"
+    inputs = ("meas/main",)
+    outputs = ("est",)
 
-        def __init__(self) -> None:
-            super().__init__()
-            self.seen: list[tuple[int, int, int, int]] = []  # k, wall ns, thread, input's seq
+    def __init__(self, fail_at: int = -1) -> None:
+        super().__init__()
+        self.fail_at = fail_at
+        self.seen: list[tuple[int, int, int, int]] = []  # k, wall ns, thread, input's seq
 
-        def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
-            m = inbox.get("meas/main")
-            self.seen.append((k, time.time_ns(), threading.get_ident(), m.seq if m is not None else -1))
-            return []
+    def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+        m = inbox.get("meas/main")
+        self.seen.append((k, time.time_ns(), threading.get_ident(), m.seq if m is not None else -1))
+        if k == self.fail_at:
+            raise RuntimeError(f"step {k} failed")
+        return []
 
+
+LATE = dict(hz=5.0, last=5, late_s=0.04, wait_s=0.08)
+
+
+def feed_late(node: Follower, stats: Path, skipped: int) -> tuple[list[Any], int, dict[int, int], float]:
+    """Run ``node`` in real time on a loop thread and put its input ``late_s`` after its phase every tick
+    but ``skipped``. Returns (what run_service returned or raised, loop thread id, put times, epoch)."""
     port = free_port()
     run = f"late{port}"
-    node = Follower()
-    hz, last, late_s, wait_s = 5.0, 5, 0.04, 0.08
-    skipped = 3  # no measurement at this tick
-    start = time.time() + 1.0
+    hz, last, late_s, wait_s = LATE["hz"], int(LATE["last"]), LATE["late_s"], LATE["wait_s"]
+    start = time.time() + 2.0
     opts = LoopOptions(clock="realtime", tick_hz=hz, last_tick=last, start_at=start, fresh_wait_s=wait_s,
-                       stats_path=str(tmp_path / "stats.json"))
-    phase = default_phase_s("observer", 1 / hz)
+                       stats_path=str(stats))
+    phase = default_phase_s(node.service, 1 / hz)
     put_at: dict[int, int] = {}
-    result: list[int] = []
+    result: list[Any] = []
+
+    def loop() -> None:
+        try:
+            result.append(run_service(node, BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)), opts,
+                                      log=lambda _l: None))
+        except RuntimeError as exc:
+            result.append(exc)
+
     with open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",))) as hub:
-        t = threading.Thread(target=lambda: result.append(run_service(
-            node, BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)), opts, log=lambda _l: None)))
+        t = threading.Thread(target=loop)
         t.start()
         w = Writer(hub, run, epoch_ns=round(start * 1e9))
+        deadline = time.monotonic() + 10
+        while not w.publisher("meas/main").matching_status and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # routes settle (see shared.lockstep)
+        assert time.time() < start, "the service took over 2 s to subscribe"
         for k in range(last + 1):
             time.sleep(max(0.0, start + k / hz + phase + late_s - time.time()))
-            if k != skipped:
+            if k != skipped and t.is_alive():
                 put_at[k] = time.time_ns()
                 w.publish("meas/main", Measurement(k / hz, "sensor-main", k + 1, "main", (0.0, 0.0, 0.0)),
                           k / hz, k)
         t.join(timeout=20)
-    assert result == [0] and t.ident is not None
-    assert [s[0] for s in node.seen] == list(range(last + 1))
+    assert not t.is_alive() and t.ident is not None
+    return result, t.ident, put_at, start
+
+
+def test_a_late_input_is_stepped_on_as_it_arrives(tmp_path: Path) -> None:
+    """At its phase a service with a same-period input waits for it; the step then runs on the zenoh
+    thread the moment it arrives (not after waking the loop), and if it never comes the loop steps on
+    what it has once the wait runs out."""
+    node, skipped = Follower(), 3  # no measurement at tick 3
+    result, loop_id, put_at, start = feed_late(node, tmp_path / "stats.json", skipped)
+    hz, wait_s = LATE["hz"], LATE["wait_s"]
+    phase = default_phase_s(node.service, 1 / hz)
+    assert result == [0]
+    assert [s[0] for s in node.seen] == list(range(int(LATE["last"]) + 1))
     for k, wall, thread, seq in node.seen:
         if k == skipped:  # the loop itself, after the whole wait, on the last tick's measurement
-            assert thread == t.ident and seq == k
+            assert thread == loop_id and seq == k
             assert wall >= (start + k / hz + phase + wait_s) * 1e9 - 2e6
         else:  # the network thread, on this tick's measurement, once it is there
-            assert thread != t.ident and seq == k + 1 and wall >= put_at[k], k
+            assert thread != loop_id and seq == k + 1 and wall >= put_at[k], k
     stats = json.loads((tmp_path / "stats.json").read_text())
-    assert stats["input_wait_p50_ms"] >= late_s * 1e3 - 2
+    assert stats["input_wait_p50_ms"] >= LATE["late_s"] * 1e3 - 2
+
+
+def test_a_step_that_fails_on_the_network_thread_ends_the_service(tmp_path: Path) -> None:
+    """An exception in a step the network thread ran is not lost in zenoh's callback: the loop raises it
+    and the service stops there, as it would for a step of its own."""
+    node = Follower(fail_at=2)
+    result, loop_id, _, _ = feed_late(node, tmp_path / "stats.json", skipped=-1)
+    assert len(result) == 1 and isinstance(result[0], RuntimeError) and str(result[0]) == "step 2 failed"
+    assert [s[0] for s in node.seen] == [0, 1, 2]  # tick 2 was not stepped again, nor anything after
+    assert node.seen[2][2] != loop_id

@@ -295,8 +295,8 @@ class ServiceLoop:
         self.k = 0
         self.epoch_ns = 0
         self.started = threading.Event()
-        self.armed: tuple[int, list[str]] | None = None  # tick k, inputs: the network thread steps k
-        self.stepped_k = -1                               # once they are all in
+        self.awaiting: list[str] = []  # inputs of tick ``k`` the loop waits for: the network thread steps k
+        self.stepped_k = -1            # once they are all in
         self.stepped_ns = 0
         # lockstep
         self.ticks: dict[int, Tick] = {}
@@ -402,15 +402,15 @@ class ServiceLoop:
                 self.started.set()
             if suffix != TICK and r.msg is not None:
                 self._apply(r, self.k)
-                armed = self.armed
-                if armed is not None and all(self.inbox_k.get(s, -1) >= armed[0] for s in armed[1]):
+                k = self.k
+                if self.awaiting and all(self.inbox_k.get(s, -1) >= k for s in self.awaiting):
                     # the last awaited input: step right here rather than wake the main thread to do it
                     # (one thread wake-up less per late hop, a tenth of a millisecond on a busy machine)
-                    self.armed = None
+                    self.awaiting = []
                     try:
-                        self._step_realtime(armed[0])
+                        self._step_realtime(k)
                     except Exception as exc:  # handed to the loop, which re-raises it
-                        self.error, self.stepped_k = exc, armed[0]
+                        self.error, self.stepped_k = exc, k
                 self.arrival.notify_all()
 
     def _step_realtime(self, k: int) -> None:
@@ -460,14 +460,14 @@ class ServiceLoop:
             with arrival:
                 need = [s for s in fresh if k % every == 0 or not s.startswith("meas/")] if wait_ns else []
                 if need and any(inbox_k.get(s, -1) < k for s in need):
-                    self.k, self.armed = k, (k, need)  # the network thread steps when the last one is in
+                    self.k, self.awaiting = k, need  # the network thread steps when the last one is in
                     until = woke + wait_ns
                     while self.stepped_k < k:
                         rest = until - time.monotonic_ns()
                         if rest <= 0:
                             break
                         arrival.wait(rest / 1e9)
-                    self.armed = None
+                    self.awaiting = []
                     if self.error is not None:
                         raise self.error
                 if self.stepped_k < k:  # inputs in at the phase, or the wait ran out: step on what is here

@@ -205,7 +205,7 @@ class Follower(Ticker):
         return []
 
 
-LATE = dict(hz=5.0, last=5, late_s=0.04, wait_s=0.08)
+LATE_HZ, LATE_LAST, LATE_S, WAIT_S = 5.0, 5, 0.04, 0.08  # the input comes 40 ms after the phase
 
 
 def feed_late(node: Follower, stats: Path, skipped: int) -> tuple[list[Any], int, dict[int, int], float]:
@@ -213,9 +213,9 @@ def feed_late(node: Follower, stats: Path, skipped: int) -> tuple[list[Any], int
     but ``skipped``. Returns (what run_service returned or raised, loop thread id, put times, epoch)."""
     port = free_port()
     run = f"late{port}"
-    hz, last, late_s, wait_s = LATE["hz"], int(LATE["last"]), LATE["late_s"], LATE["wait_s"]
+    hz, last = LATE_HZ, LATE_LAST
     start = time.time() + 2.0
-    opts = LoopOptions(clock="realtime", tick_hz=hz, last_tick=last, start_at=start, fresh_wait_s=wait_s,
+    opts = LoopOptions(clock="realtime", tick_hz=hz, last_tick=last, start_at=start, fresh_wait_s=WAIT_S,
                        stats_path=str(stats))
     phase = default_phase_s(node.service, 1 / hz)
     put_at: dict[int, int] = {}
@@ -238,7 +238,7 @@ def feed_late(node: Follower, stats: Path, skipped: int) -> tuple[list[Any], int
         time.sleep(0.2)  # routes settle (see shared.lockstep)
         assert time.time() < start, "the service took over 2 s to subscribe"
         for k in range(last + 1):
-            time.sleep(max(0.0, start + k / hz + phase + late_s - time.time()))
+            time.sleep(max(0.0, start + k / hz + phase + LATE_S - time.time()))
             if k != skipped and t.is_alive():
                 put_at[k] = time.time_ns()
                 w.publish("meas/main", Measurement(k / hz, "sensor-main", k + 1, "main", (0.0, 0.0, 0.0)),
@@ -254,18 +254,17 @@ def test_a_late_input_is_stepped_on_as_it_arrives(tmp_path: Path) -> None:
     what it has once the wait runs out."""
     node, skipped = Follower(), 3  # no measurement at tick 3
     result, loop_id, put_at, start = feed_late(node, tmp_path / "stats.json", skipped)
-    hz, wait_s = LATE["hz"], LATE["wait_s"]
-    phase = default_phase_s(node.service, 1 / hz)
+    phase = default_phase_s(node.service, 1 / LATE_HZ)
     assert result == [0]
-    assert [s[0] for s in node.seen] == list(range(int(LATE["last"]) + 1))
+    assert [s[0] for s in node.seen] == list(range(LATE_LAST + 1))
     for k, wall, thread, seq in node.seen:
         if k == skipped:  # the loop itself, after the whole wait, on the last tick's measurement
             assert thread == loop_id and seq == k
-            assert wall >= (start + k / hz + phase + wait_s) * 1e9 - 2e6
+            assert wall >= (start + k / LATE_HZ + phase + WAIT_S) * 1e9 - 2e6
         else:  # the network thread, on this tick's measurement, once it is there
             assert thread != loop_id and seq == k + 1 and wall >= put_at[k], k
     stats = json.loads((tmp_path / "stats.json").read_text())
-    assert stats["input_wait_p50_ms"] >= LATE["late_s"] * 1e3 - 2
+    assert stats["input_wait_p50_ms"] >= LATE_S * 1e3 - 2
 
 
 def test_a_step_that_fails_on_the_network_thread_ends_the_service(tmp_path: Path) -> None:

@@ -297,7 +297,7 @@ class ServiceLoop:
         self.started = threading.Event()
         self.awaiting: list[str] = []  # inputs of tick ``k`` the loop waits for: the network thread steps k
         self.stepped_k = -1            # once they are all in
-        self.stepped_ns = 0
+        self.step_began_ns = 0         # when the last step of either thread began (end of the input wait)
         # lockstep
         self.ticks: dict[int, Tick] = {}
         self.held: list[Received] = []
@@ -415,10 +415,10 @@ class ServiceLoop:
 
     def _step_realtime(self, k: int) -> None:
         """Step tick ``k`` (lock held; main thread or network thread, whichever has the inputs first)."""
-        self.k = k
+        self.k, self.step_began_ns = k, time.monotonic_ns()
         self._step(k)
         self.writer.take_puts()
-        self.stepped_k, self.stepped_ns = k, time.monotonic_ns()
+        self.stepped_k = k
 
     def run_realtime(self) -> int:
         o = self.opts
@@ -473,7 +473,7 @@ class ServiceLoop:
                 if self.stepped_k < k:  # inputs in at the phase, or the wait ran out: step on what is here
                     self._step_realtime(k)
                 if need:
-                    stats.input_wait_ms.append((self.stepped_ns - woke) / 1e6)
+                    stats.input_wait_ms.append((self.step_began_ns - woke) / 1e6)
             stats.step((woke - deadline) / 1e6)
             if time.monotonic_ns() > deadline + period_ns:
                 stats.overrun()

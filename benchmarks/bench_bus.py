@@ -4,6 +4,8 @@
   pays), configured like the services (peer, loopback, BLOCK + express). Round trips after a warm-up.
 * ``fanout7``: the same with 7 echo processes answering one put: the lockstep pattern (tick out to
   seven services, seven acks back) without any work or protocol, i.e. its floor on this machine.
+* ``fanout_sweep``: the same for 1 … 7 echo processes, once: how the floor grows with the number of
+  processes that answer a put (on a machine with fewer cores than processes, by about one echo's CPU).
 * ``lockstep``: ``shipsync up --clock lockstep`` on ``paper`` (7 stepped services + clock); the clock's
   tick period (tick put → last acknowledgement). Triples (ping-pong, fan-out, lockstep run) are
   interleaved; each gives the ratios tick / round trip and tick / fan-out floor; medians reported.
@@ -134,6 +136,16 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
                 proc.wait()
     return {"echoes": echoes, "rounds": len(rtts), "p50_ms": percentile(rtts, 50),
             "p99_ms": percentile(rtts, 99), "mean_ms": sum(rtts) / len(rtts)}
+
+
+def fanout_sweep(rounds: int, rtt_ms: float, most: int = 7) -> list[dict[str, Any]]:
+    """:func:`ping_pong` with 1 … ``most`` echo processes: the floor of a put answered by that many
+    processes, and its ratio to ``rtt_ms`` (the round trip of the same run)."""
+    rows = []
+    for n in range(1, most + 1):
+        r = ping_pong(rounds, echoes=n)
+        rows.append({**r, "over_rtt": r["p50_ms"] / rtt_ms})
+    return rows
 
 
 # --------------------------------------------------------------------------------------------
@@ -329,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         result["fanout7_p50_ms"] = median([p["fanout7"]["p50_ms"] for p in pairs])
         result["fanout7_over_rtt"] = median([p["fanout7_over_rtt"] for p in pairs])
         result["tick_over_fanout7"] = median([p["tick_over_fanout7"] for p in pairs])
+        log("bench_bus: the fan-out floor for 1 … 7 echo processes")
+        result["fanout_sweep"] = fanout_sweep(a.rounds // 2, result["rtt_p50_ms"])
         log("bench_bus: a short lockstep run (10 s) for the CPU floor")
         short = lockstep_once(10.0, tmp, 99)
         result["cpu_floor"] = cpu_floor([p["lockstep"] for p in pairs], short, result["rtt_p50_ms"])

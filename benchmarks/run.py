@@ -406,6 +406,11 @@ def render_bus(d: dict[str, Any]) -> Section:
         s.figures.append(Figure("lockstep CPU floor (CPU per tick / cores) / round trip",
                                 f"{f3(cf['floor_over_rtt'], '×')} ({f3(cf['floor_tick_ms'])} ms)", "(reported)",
                                 "info", "bus"))
+    s.body += _fanout_body(d)
+    x7 = num(d.get("fanout7_over_rtt"))
+    if x7 is not None:
+        s.figures.append(Figure("lockstep pattern with no work (one put, 7 echo processes answer) / round trip",
+                                f"{f3(x7, '×')} ({f3(d['fanout7_p50_ms'])} ms)", "(reported)", "info", "bus"))
     for rt in d.get("realtime", {}).values():
         hz = rt["hz"]
         hzs = f"{hz:g}"
@@ -448,6 +453,30 @@ def render_bus(d: dict[str, Any]) -> Section:
         s.figures.append(Figure(f"real time {label}, overruns (all services)", f3(ov),
                                 "0" if gated else "(reported)", verdict(ov == 0) if gated else "info", "bus"))
     return s
+
+
+def _fanout_body(d: dict[str, Any]) -> list[str]:
+    """The lockstep pattern stripped of all work: one put answered by N echo processes."""
+    sweep = d.get("fanout_sweep")
+    if not sweep:
+        return []
+    within = [r["echoes"] for r in sweep if r["over_rtt"] <= 2.0]
+    xs, ys = [r["echoes"] for r in sweep[1:]], [r["p50_ms"] for r in sweep[1:]]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    slope = (sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True))
+             / max(sum((x - mx) ** 2 for x in xs), 1e-12))
+    body = [f"**The pattern's own floor**: one put answered by N processes that echo it at once (no decoding, "
+            f"no work, one answer each where a lockstep service puts its data and an ack). With 7 echoes, as in "
+            f"lockstep, it took {f3(d.get('fanout7_p50_ms'), 'ms')} p50 = {f3(d.get('fanout7_over_rtt'), '×')} "
+            f"the round trip (median over the pairs); the lockstep tick is {f3(d.get('tick_over_fanout7'), '×')} "
+            f"that. In the sweep below, once in this run, each echo process past the first adds "
+            f"{f3(slope, 'ms')} (least-squares slope), as work queued on too few cores would, not the "
+            f"constant cost of waiting on parallel answers: "
+            + (f"2× the round trip holds for at most {max(within)} echo processes." if within else
+               "no number of echo processes stays within 2× the round trip."), ""]
+    body += table(["echo processes", "p50 ms", "p99 ms", "p50 / round trip"], [
+        [str(r["echoes"]), f3(r["p50_ms"]), f3(r["p99_ms"]), f3(r["over_rtt"], "×")] for r in sweep])
+    return body
 
 
 def render_view(d: dict[str, Any]) -> Section:

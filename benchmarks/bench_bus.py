@@ -5,7 +5,7 @@
 * ``fanout7``: the same with 7 echo processes answering one put: the lockstep pattern (tick out to
   seven services, seven acks back) without any work or protocol, i.e. its floor on this machine.
 * ``fanout_sweep``: the same for 1 … 7 echo processes, once: how the floor grows with the number of
-  processes that answer a put (on a machine with fewer cores than processes, by about one echo's CPU).
+  processes that answer a put, and the CPU a round costs over all of them (``cpu_ms_per_round``).
 * ``lockstep``: ``shipsync up --clock lockstep`` on ``paper`` (7 stepped services + clock); the clock's
   tick period (tick put → last acknowledgement). Triples (ping-pong, fan-out, lockstep run) are
   interleaved; each gives the ratios tick / round trip and tick / fan-out floor; medians reported.
@@ -115,7 +115,10 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
                 raise RuntimeError(f"echo processes did not come up: {sorted(missing)}")
             time.sleep(0.3)  # routes settle (see shared.lockstep)
             payload = b"x" * 64
+            cpu0 = 0.0
             for i in range(warmup + rounds):
+                if i == warmup:
+                    cpu0 = time.process_time() + sum(_cpu_s(p.pid) for p in procs)
                 with lock:
                     count[0] = 0
                 got.clear()
@@ -125,6 +128,7 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
                     raise RuntimeError(f"round {i} lost")
                 if i >= warmup:
                     rtts.append((time.perf_counter_ns() - t0) / 1e6)
+            cpu_s = time.process_time() + sum(_cpu_s(p.pid) for p in procs) - cpu0
             pub.put(b"stop")
             watcher.close()
     finally:
@@ -135,7 +139,15 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
                 proc.kill()
                 proc.wait()
     return {"echoes": echoes, "rounds": len(rtts), "p50_ms": percentile(rtts, 50),
-            "p99_ms": percentile(rtts, 99), "mean_ms": sum(rtts) / len(rtts)}
+            "p99_ms": percentile(rtts, 99), "mean_ms": sum(rtts) / len(rtts),
+            # every process's CPU (all its threads, zenoh's included) per measured round
+            "cpu_ms_per_round": cpu_s / len(rtts) * 1e3}
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far, all threads (``/proc/PID/stat``), s."""
+    fields = Path(f"/proc/{pid}/stat").read_text(encoding="ascii").rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def fanout_sweep(rounds: int, rtt_ms: float, most: int = 7) -> list[dict[str, Any]]:

@@ -474,8 +474,16 @@ def _fanout_body(d: dict[str, Any]) -> list[str]:
             f"constant cost of waiting on parallel answers: "
             + (f"2× the round trip holds for at most {max(within)} echo processes." if within else
                "no number of echo processes stays within 2× the round trip."), ""]
-    body += table(["echo processes", "p50 ms", "p99 ms", "p50 / round trip"], [
-        [str(r["echoes"]), f3(r["p50_ms"]), f3(r["p99_ms"]), f3(r["over_rtt"], "×")] for r in sweep])
+    last = sweep[-1]
+    if "cpu_ms_per_round" in last:
+        cores = (d.get("cpu_floor") or {}).get("cores") or 2
+        body += [f"A round with {last['echoes']} echoes costs {f3(last['cpu_ms_per_round'], 'ms')} of CPU over "
+                 f"all the processes (zenoh's threads included), {f3(last['cpu_ms_per_round'] / cores, 'ms')} per "
+                 f"core on {cores} cores: the bare pattern is bound by CPU here, and a lockstep tick, which "
+                 f"adds the data messages and the work, cannot be shorter.", ""]
+    body += table(["echo processes", "p50 ms", "p99 ms", "p50 / round trip", "CPU per round ms"], [
+        [str(r["echoes"]), f3(r["p50_ms"]), f3(r["p99_ms"]), f3(r["over_rtt"], "×"),
+         f3(r.get("cpu_ms_per_round"))] for r in sweep])
     return body
 
 

@@ -4,6 +4,8 @@
   pays), configured like the services (peer, loopback, BLOCK + express). Round trips after a warm-up.
 * ``fanout7``: the same with 7 echo processes answering one put: the lockstep pattern (tick out to
   seven services, seven acks back) without any work or protocol, i.e. its floor on this machine.
+* ``core_scaling``: lockstep with the whole run pinned to one CPU against all of them (2 pairs): how
+  the tick depends on the number of cores.
 * ``fanout_sweep``: the same for 1 … 7 echo processes, once: how the floor grows with the number of
   processes that answer a put, and the CPU a round costs over all of them (``cpu_ms_per_round``).
 * ``lockstep``: ``shipsync up --clock lockstep`` on ``paper`` (7 stepped services + clock); the clock's
@@ -164,12 +166,15 @@ def fanout_sweep(rounds: int, rtt_ms: float, most: int = 7) -> list[dict[str, An
 # shipsync up
 # --------------------------------------------------------------------------------------------
 
-def run_up(scenario: Path, clock: str, duration: float, out: Path, extra: list[str] = ()) -> dict[str, Any]:  # type: ignore[assignment]
+def run_up(scenario: Path, clock: str, duration: float, out: Path, extra: list[str] = (),  # type: ignore[assignment]
+           cpus: set[int] | None = None) -> dict[str, Any]:
     cmd = [PY, "-m", "services.cli", "up", str(scenario), "--clock", clock, "--duration", repr(duration),
            "--out", str(out), "--no-logger", "--viewer", "none", *extra]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # ``cpus``: the launcher and everything it starts run on those CPUs only (children inherit it)
+    pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
     p = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                       timeout=duration * 3 + 120)
+                       timeout=duration * 6 + 120, preexec_fn=pin)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd[2:])} exited {p.returncode}: {p.stderr[-1500:]}")
@@ -180,8 +185,8 @@ def run_up(scenario: Path, clock: str, duration: float, out: Path, extra: list[s
     return bus
 
 
-def lockstep_once(duration: float, tmp: Path, i: int) -> dict[str, Any]:
-    bus = run_up(PAPER, "lockstep", duration, tmp / f"ls{i}")
+def lockstep_once(duration: float, tmp: Path, i: int, cpus: set[int] | None = None) -> dict[str, Any]:
+    bus = run_up(PAPER, "lockstep", duration, tmp / f"ls{i}", cpus=cpus)
     c = bus["services"]["clock"]
     return {"ticks": c["ticks"], "tick_p50_ms": c["tick_p50_ms"], "tick_p99_ms": c["tick_p99_ms"],
             "tick_mean_ms": c["tick_mean_ms"], "ticks_per_s": c["ticks"] / c["wall_s"],
@@ -199,6 +204,21 @@ def cpu_floor(long_runs: list[dict[str, Any]], short: dict[str, Any], rtt_ms: fl
     return {"cpu_ms_per_tick": cpu_ms, "cores": cores, "floor_tick_ms": cpu_ms / cores,
             "floor_over_rtt": cpu_ms / cores / rtt_ms, "short_ticks": short["ticks"],
             "per_pair_cpu_ms": per_tick}
+
+
+def core_scaling(duration: float, tmp: Path, reps: int = 2) -> dict[str, Any] | None:
+    """Lockstep tick p50 with the whole run on one CPU against all of this process's CPUs, ``reps``
+    interleaved pairs: a tick bound by CPU shortens with every core added (ratio ≈ cores), one bound by
+    waiting on the bus would not. None on a one-CPU machine."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None
+    one, every = [], []
+    for i in range(reps):
+        one.append(lockstep_once(duration, tmp, 200 + i, cpus={cpus[0]})["tick_p50_ms"])
+        every.append(lockstep_once(duration, tmp, 300 + i, cpus=set(cpus))["tick_p50_ms"])
+    return {"cores": len(cpus), "duration": duration, "one_core_tick_p50_ms": one, "all_cores_tick_p50_ms": every,
+            "ratio": median(one) / median(every)}
 
 
 def rated_scenario(tmp: Path, hz: float) -> Path:
@@ -358,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
         log("bench_bus: a short lockstep run (10 s) for the CPU floor")
         short = lockstep_once(10.0, tmp, 99)
         result["cpu_floor"] = cpu_floor([p["lockstep"] for p in pairs], short, result["rtt_p50_ms"])
+        log("bench_bus: lockstep on one core against all of them")
+        result["core_scaling"] = core_scaling(a.lockstep_duration / 2, tmp, 1 if a.quick else 2)
         result["startup_alive_s"] = median([p["lockstep"]["alive_s"] for p in pairs])
         result["startup_first_step_s"] = median([p["lockstep"]["first_step_s"] for p in pairs])
         result["realtime"] = {}

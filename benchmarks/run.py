@@ -406,6 +406,17 @@ def render_bus(d: dict[str, Any]) -> Section:
         s.figures.append(Figure("lockstep CPU floor (CPU per tick / cores) / round trip",
                                 f"{f3(cf['floor_over_rtt'], '×')} ({f3(cf['floor_tick_ms'])} ms)", "(reported)",
                                 "info", "bus"))
+    cs = d.get("core_scaling")
+    if cs:
+        s.body += [f"**On one core against {cs['cores']}**: the same lockstep run ({f3(cs['duration'])} simulated s, "
+                   f"{len(cs['one_core_tick_p50_ms'])} interleaved pair(s)) with every process pinned to one CPU "
+                   f"has a tick p50 of {', '.join(f3(x) for x in cs['one_core_tick_p50_ms'])} ms, against "
+                   f"{', '.join(f3(x) for x in cs['all_cores_tick_p50_ms'])} ms on all {cs['cores']} cores: "
+                   f"{f3(cs['ratio'], '×')} longer"
+                   + (", so the tick is set by the CPU it needs, not by waiting on the bus." if cs["ratio"] >= 1.5
+                      else ": on this machine the tick is not mainly a matter of CPU."), ""]
+        s.figures.append(Figure(f"lockstep tick p50 on one core / on {cs['cores']}", f3(cs["ratio"], "×"),
+                                "(reported)", "info", "bus"))
     s.body += _fanout_body(d)
     x7 = num(d.get("fanout7_over_rtt"))
     if x7 is not None:

@@ -481,17 +481,20 @@ def _fanout_body(d: dict[str, Any]) -> list[str]:
             f"lockstep, it took {f3(d.get('fanout7_p50_ms'), 'ms')} p50 = {f3(d.get('fanout7_over_rtt'), '×')} "
             f"the round trip (median over the pairs); the lockstep tick is {f3(d.get('tick_over_fanout7'), '×')} "
             f"that. In the sweep below, once in this run, each echo process past the first adds "
-            f"{f3(slope, 'ms')} (least-squares slope), as work queued on too few cores would, not the "
-            f"constant cost of waiting on parallel answers: "
+            f"{f3(slope, 'ms')} (least-squares slope); "
             + (f"2× the round trip holds for at most {max(within)} echo processes." if within else
                "no number of echo processes stays within 2× the round trip."), ""]
     last = sweep[-1]
-    if "cpu_ms_per_round" in last:
-        cores = (d.get("cpu_floor") or {}).get("cores") or 2
+    cores = (d.get("cpu_floor") or {}).get("cores")
+    if "cpu_ms_per_round" in last and cores:
+        per_core = last["cpu_ms_per_round"] / cores
+        # CPU spread perfectly over the cores close to the round itself: the round is waiting for CPU
+        bound = per_core >= 0.75 * last["p50_ms"]
         body += [f"A round with {last['echoes']} echoes costs {f3(last['cpu_ms_per_round'], 'ms')} of CPU over "
-                 f"all the processes (zenoh's threads included), {f3(last['cpu_ms_per_round'] / cores, 'ms')} per "
-                 f"core on {cores} cores: the bare pattern is bound by CPU here, and a lockstep tick, which "
-                 f"adds the data messages and the work, cannot be shorter.", ""]
+                 f"all the processes (zenoh's threads included), {f3(per_core, 'ms')} per core on {cores} cores "
+                 f"against the sweep's {f3(last['p50_ms'], 'ms')} round (p50): "
+                 + ("the bare pattern is bound by CPU here, and a lockstep tick, which adds the data messages and "
+                    "the work, cannot be shorter." if bound else "the bare pattern is not bound by CPU here."), ""]
     body += table(["echo processes", "p50 ms", "p99 ms", "p50 / round trip", "CPU per round ms"], [
         [str(r["echoes"]), f3(r["p50_ms"]), f3(r["p99_ms"]), f3(r["over_rtt"], "×"),
          f3(r.get("cpu_ms_per_round"))] for r in sweep])

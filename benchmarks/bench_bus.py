@@ -1,7 +1,9 @@
 """The bus limit: Zenoh ping-pong against the lockstep tick, and the real-time loop at 100 and 500 Hz.
 
 * ``rtt``: two processes, a raw Zenoh put and a callback echo (the floor any protocol on this bus
-  pays), configured like the services (peer, loopback, BLOCK + express). Round trips after a warm-up.
+  pays), configured like the services (peer, loopback, BLOCK + express, direct callbacks that keep
+  their thread state). Round trips after a warm-up. ``rtt_plain``: the same with plain direct
+  callbacks (a thread state made and destroyed per message), as the services had before.
 * ``fanout7``: the same with 7 echo processes answering one put: the lockstep pattern (tick out to
   seven services, seven acks back) without any work or protocol, i.e. its floor on this machine.
 * ``core_scaling``: lockstep with the whole run pinned to one CPU against all of them (2 pairs): how
@@ -56,11 +58,12 @@ def _keys(run: str, index: int = 0) -> tuple[str, str]:
     return f"shipsync/{run}/bench/ping", f"shipsync/{run}/bench/pong/{index}"
 
 
-def pong(hub: str, run: str, index: int) -> int:
-    """Echo every ping back until a payload ``b"stop"``."""
+def pong(hub: str, run: str, index: int, kept: bool = True) -> int:
+    """Echo every ping back until a payload ``b"stop"``. ``kept``: the callback keeps its thread state
+    (:func:`shared.bus.keep_thread_state`), as the services' callbacks do."""
     import zenoh
 
-    from shared.bus import BusOptions, zenoh_config
+    from shared.bus import BusOptions, keep_thread_state, zenoh_config
 
     ping_key, pong_key = _keys(run, index)
     done = threading.Event()
@@ -68,6 +71,8 @@ def pong(hub: str, run: str, index: int) -> int:
         pub = s.declare_publisher(pong_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
 
         def on(sample: Any) -> None:
+            if kept:
+                keep_thread_state()
             data = sample.payload.to_bytes()
             if data == b"stop":
                 done.set()
@@ -81,19 +86,20 @@ def pong(hub: str, run: str, index: int) -> int:
     return 0
 
 
-def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]:
+def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200, kept: bool = True) -> dict[str, Any]:
     """One put, ``echoes`` processes answer; a round ends with the last answer. With 7 echoes this is
-    the lockstep pattern with no work at all (tick fan-out, ack fan-in): the protocol's floor."""
+    the lockstep pattern with no work at all (tick fan-out, ack fan-in): the protocol's floor.
+    ``kept=False``: plain direct callbacks, which make and destroy a Python thread state per message."""
     import zenoh
 
-    from shared.bus import AliveWatcher, BusOptions, zenoh_config
+    from shared.bus import AliveWatcher, BusOptions, keep_thread_state, zenoh_config
 
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
     run = f"pp{port}"
     ping_key, _ = _keys(run)
     procs = [subprocess.Popen([PY, "-m", "benchmarks.bench_bus", "--pong", "--hub", hub, "--run-id", run,
-                               "--index", str(i)],
+                               "--index", str(i), *(() if kept else ("--plain",))],
                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
              for i in range(echoes)]
     rtts: list[float] = []
@@ -104,6 +110,8 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
             count = [0]
 
             def on(_sample: Any) -> None:
+                if kept:
+                    keep_thread_state()
                 with lock:
                     count[0] += 1
                     if count[0] == echoes:
@@ -140,7 +148,7 @@ def ping_pong(rounds: int, echoes: int = 1, warmup: int = 200) -> dict[str, Any]
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-    return {"echoes": echoes, "rounds": len(rtts), "p50_ms": percentile(rtts, 50),
+    return {"echoes": echoes, "kept": kept, "rounds": len(rtts), "p50_ms": percentile(rtts, 50),
             "p99_ms": percentile(rtts, 99), "mean_ms": sum(rtts) / len(rtts),
             # every process's CPU (all its threads, zenoh's included) per measured round
             "cpu_ms_per_round": cpu_s / len(rtts) * 1e3}
@@ -337,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spin-us", type=float, default=200.0,
                     help="real-time configuration: deadline spin of the services, µs (default 200)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--plain", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -345,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.pong:
-        return pong(a.hub, a.run_id, a.index)
+        return pong(a.hub, a.run_id, a.index, kept=not a.plain)
     if a.probe:
         return probe(a.seconds, a.rt_priority, a.out)
     if a.quick:
@@ -357,15 +366,21 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(a.pairs):
             log(f"bench_bus: pair {i + 1}/{a.pairs}: ping-pong, then lockstep {a.lockstep_duration:g} s")
             rtt = ping_pong(a.rounds)
+            plain = ping_pong(a.rounds, kept=False)
             fan = ping_pong(a.rounds // 2, echoes=7)
             ls = lockstep_once(a.lockstep_duration, tmp, i)
-            result["pairs"].append({"rtt": rtt, "fanout7": fan, "lockstep": ls,
+            result["pairs"].append({"rtt": rtt, "rtt_plain": plain, "fanout7": fan, "lockstep": ls,
                                     "ratio_p50": ls["tick_p50_ms"] / rtt["p50_ms"],
+                                    "ratio_plain_p50": ls["tick_p50_ms"] / plain["p50_ms"],
                                     "fanout7_over_rtt": fan["p50_ms"] / rtt["p50_ms"],
                                     "tick_over_fanout7": ls["tick_p50_ms"] / fan["p50_ms"]})
         pairs = result["pairs"]
         result["rtt_p50_ms"] = median([p["rtt"]["p50_ms"] for p in pairs])
         result["rtt_p99_ms"] = median([p["rtt"]["p99_ms"] for p in pairs])
+        result["rtt_plain_p50_ms"] = median([p["rtt_plain"]["p50_ms"] for p in pairs])
+        result["rtt_plain_cpu_ms"] = median([p["rtt_plain"]["cpu_ms_per_round"] for p in pairs])
+        result["rtt_cpu_ms"] = median([p["rtt"]["cpu_ms_per_round"] for p in pairs])
+        result["tick_over_rtt_plain"] = median([p["ratio_plain_p50"] for p in pairs])
         result["tick_p50_ms"] = median([p["lockstep"]["tick_p50_ms"] for p in pairs])
         result["tick_p99_ms"] = median([p["lockstep"]["tick_p99_ms"] for p in pairs])
         result["ticks_per_s"] = median([p["lockstep"]["ticks_per_s"] for p in pairs])

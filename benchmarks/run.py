@@ -389,6 +389,16 @@ def render_bus(d: dict[str, Any]) -> Section:
     s.body += [f"Lockstep runs at {f3(d.get('ticks_per_s'))} ticks/s (median); its launches took "
                f"{f3(d.get('startup_alive_s'), 's')} until every service was alive and "
                f"{f3(d.get('startup_first_step_s'), 's')} to the first step seen by the launcher.", ""]
+    if d.get("rtt_plain_p50_ms") is not None:
+        s.body += [f"The round trip above uses direct callbacks that keep their Python thread state, as the "
+                   f"services do (`shared.bus.keep_thread_state`). With plain direct callbacks, which make and "
+                   f"destroy a thread state per message (the services before), it took "
+                   f"{f3(d['rtt_plain_p50_ms'], 'ms')} p50 and {f3(d['rtt_plain_cpu_ms'], 'ms')} of CPU a round, "
+                   f"against {f3(d['rtt_p50_ms'], 'ms')} and {f3(d['rtt_cpu_ms'], 'ms')}; the tick is "
+                   f"{f3(d['tick_over_rtt_plain'], '×')} that plain round trip.", ""]
+        s.figures.append(Figure("lockstep tick / plain-callback round trip (p50)",
+                                f"{f3(d['tick_over_rtt_plain'], '×')} ({f3(d['tick_p50_ms'])} / "
+                                f"{f3(d['rtt_plain_p50_ms'])} ms)", "(reported)", "info", "bus"))
     x = num(d.get("tick_over_rtt"))
     s.figures.append(Figure("lockstep tick / Zenoh round trip (p50)",
                             f"{f3(x, '×')} ({f3(d['tick_p50_ms'])} / {f3(d['rtt_p50_ms'])} ms)", "≤ 2×",

@@ -362,6 +362,30 @@ class Writer:
 # receive path
 # --------------------------------------------------------------------------------------------
 
+_KEPT: set[int] = set()  # threads whose Python thread state is kept (see keep_thread_state)
+
+
+def keep_thread_state() -> None:
+    """Give the calling zenoh network thread a Python thread state that lives as long as the thread.
+
+    A direct callback (``indirect=False``) runs on zenoh's own threads, which Python does not know:
+    each call makes a thread state on entry and destroys it on return (``PyGILState_Ensure`` /
+    ``_Release`` with nothing left over). One ``PyGILState_Ensure`` left unmatched keeps the state, so
+    each later callback on that thread only takes the GIL. That saves about a fifth of a round trip's
+    CPU (docs/BENCHMARKS.md) and keeps the direct callback, which a separate callback thread would cost
+    a thread hand-off per message. The same as pybind11's ``gil_scoped_acquire.inc_ref()``.
+    """
+    ident = threading.get_ident()
+    if ident in _KEPT:
+        return
+    _KEPT.add(ident)
+    import ctypes  # once per thread; not at import, which shared/ keeps short
+
+    api = getattr(ctypes, "pythonapi", None)  # CPython only; elsewhere callbacks just pay the churn
+    if api is not None:
+        api.PyGILState_Ensure()
+
+
 @dataclass(slots=True)
 class Received:
     """One sample off the bus. ``msg`` is None when the payload was rejected (``reason`` says why);
@@ -414,11 +438,13 @@ class Reader:
             handler = self.handler
 
             def on_sample(sample: Any, _s: str = suffix) -> None:
+                keep_thread_state()
                 handler(_s, sample)
         else:
             put = self.events.put
 
             def on_sample(sample: Any, _s: str = suffix) -> None:
+                keep_thread_state()
                 put((_s, sample))
 
         self._subs[suffix] = self.session.declare_subscriber(

@@ -6,6 +6,8 @@ import argparse
 import json
 import math
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -32,6 +34,7 @@ from shared.bus import (
 )
 from shared.contract import Command, KeySeq, ShipState, decode, encode, pose_of
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
 
 
@@ -259,6 +262,69 @@ def test_run_ids_do_not_see_each_other(pair: tuple[Any, Any, str]) -> None:
     assert [r.msg.eta[0] for r in theirs.wait(3)] == [-1.0] * 3
     time.sleep(0.1)
     assert len(mine.items) == 3 and len(theirs.items) == 3
+
+
+THREAD_STATE_PROBE = r"""
+import json, sys, threading, time
+import zenoh
+from shared.bus import BusOptions, Reader, Writer, open_session
+from shared.contract import ShipState
+
+port, n = int(sys.argv[1]), 30
+run = f"t{port}"
+a = open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",)))
+b = open_session(BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)))
+w = Writer(a, run)
+out = {}
+for name in ("raw", "reader"):  # raw first: no zenoh thread has a kept state yet
+    local, seen, done = threading.local(), [], threading.Event()
+
+    def on(*args, local=local, seen=seen, done=done):
+        seen.append([threading.get_ident(), getattr(local, "mark", False)])
+        local.mark = True
+        if len(seen) == n:
+            done.set()
+
+    if name == "raw":
+        sub = b.declare_subscriber(f"shipsync/{run}/state/main", zenoh.handlers.Callback(on, indirect=False))
+    else:
+        reader = Reader(b, run, ("state/main",), handler=on)
+    pub = w.publisher("state/main")
+    while not pub.matching_status:
+        time.sleep(0.01)
+    time.sleep(0.2)
+    for i in range(1, n + 1):
+        w.publish("state/main", ShipState(0.0, "plant-main", i, "main", (1.0, 2.0, 0.5), (0.0, 0.0, 0.0)), 0.0, i)
+        time.sleep(0.002)
+    done.wait(10.0)
+    if name == "raw":
+        sub.undeclare()
+    else:
+        reader.close()
+    out[name] = seen
+out["main"] = threading.get_ident()
+b.close()
+a.close()
+print(json.dumps(out))
+"""
+
+
+def test_callbacks_keep_their_thread_state() -> None:
+    """A Reader's direct callbacks run on zenoh's threads with a Python thread state that outlives each
+    call: a ``threading.local`` (which lives in the thread state) set in one callback is still there in
+    the next on that thread. A raw direct callback loses it every time; that churn is what
+    :func:`shared.bus.keep_thread_state` removes. In a fresh process, since a kept state stays for
+    every later callback on that thread."""
+    p = subprocess.run([sys.executable, "-c", THREAD_STATE_PROBE, str(free_port())], cwd=ROOT,
+                       capture_output=True, text=True, timeout=40)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout)
+    raw, kept = got["raw"], got["reader"]
+    assert len(raw) == len(kept) == 30
+    assert all(ident != got["main"] for ident, _ in raw + kept)  # zenoh's threads, not the main one
+    assert not any(seen for _, seen in raw)
+    # only the first callback on each zenoh thread finds the local unset
+    assert sum(not seen for _, seen in kept) == len({ident for ident, _ in kept})
 
 
 def test_liveliness_tokens_come_and_go(pair: tuple[Any, Any, str]) -> None:

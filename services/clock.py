@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Any
 
-from shared.bus import add_bus_arguments, bus_options
+from shared.bus import add_bus_arguments, bus_options, one_receive_thread
 from shared.cliargs import nonneg
 from shared.contract import SERVICES, STEPPED
 from shared.errors import UserError
@@ -60,6 +60,7 @@ def main(args: argparse.Namespace) -> int:
             relevant=_inputs_of(sc, args.stepped) if args.clock == "lockstep" else None,
             rejoin_timeout_s=args.rejoin_timeout,
         )
+        one_receive_thread()  # before its session opens
         stop = StopFlag()
         clock = Clock(bus_options(args, service="clock"), opts, stop, default_log)
         lockstep = args.clock == "lockstep"

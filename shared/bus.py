@@ -203,6 +203,19 @@ def zenoh_config(opts: BusOptions) -> zenoh.Config:
     return conf
 
 
+ONE_RX_THREAD = "(rx:(worker_threads:1))"  # zenoh's runtime configuration (ZENOH_RUNTIME)
+
+
+def one_receive_thread() -> None:
+    """Run zenoh's receive side on one thread in this process (``ZENOH_RUNTIME``, unless already set);
+    call before the process opens its first session. Callbacks that all take the GIL gain nothing from
+    a second receive thread (zenoh's default is one per core) but hand-offs of the GIL between the
+    two: a lockstep tick is about 7 % shorter with one (docs/DESIGN.md, "Callbacks"). Not for the
+    logger, whose samples go to a Rust-side queue without the GIL, nor for the launcher, whose children
+    would inherit it."""
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_RX_THREAD)
+
+
 def open_session(opts: BusOptions) -> zenoh.Session:
     """Open a session (use it as a context manager so it is always closed)."""
     import zenoh

@@ -50,6 +50,7 @@ from shared.bus import (
     add_bus_arguments,
     bus_options,
     declare_alive,
+    one_receive_thread,
     session_scope,
 )
 from shared.cliargs import nonneg
@@ -245,11 +246,13 @@ def exit_with_parent() -> None:
 
 
 def tune_process(rt_priority: int = 0) -> None:
-    """Tighter sleeps (1 µs timer slack instead of 50 µs) and, if asked, SCHED_FIFO. Call before the
-    zenoh session opens, so its threads inherit the policy."""
+    """Tighter sleeps (1 µs timer slack instead of 50 µs), one zenoh receive thread
+    (:func:`shared.bus.one_receive_thread`) and, if asked, SCHED_FIFO. Call before the zenoh session
+    opens, so its threads are made that way."""
     libc = _libc()
     if libc is not None and sys.platform.startswith("linux"):
         libc.prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK, 1 ns
+    one_receive_thread()
     # a deadline wake-up needs the GIL, which a zenoh callback may hold: ask for it back after
     # 0.1 ms rather than the default 5 ms
     sys.setswitchinterval(1e-4)

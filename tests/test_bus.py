@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import socket
 import subprocess
 import sys
@@ -18,6 +19,7 @@ import pytest
 
 from shared.bus import (
     HEADER,
+    ONE_RX_THREAD,
     SCOUTING_DELAY_MS,
     AliveWatcher,
     BusError,
@@ -265,12 +267,15 @@ def test_run_ids_do_not_see_each_other(pair: tuple[Any, Any, str]) -> None:
 
 
 THREAD_STATE_PROBE = r"""
-import json, sys, threading, time
+import json, os, sys, threading, time
 import zenoh
 from shared.bus import BusOptions, Reader, Writer, open_session
 from shared.contract import ShipState
 
 port, n = int(sys.argv[1]), 30
+if sys.argv[2:] == ["tuned"]:
+    from shared.runtime import tune_process
+    tune_process()  # as a stepped service does before its session opens
 run = f"t{port}"
 a = open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",)))
 b = open_session(BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",)))
@@ -303,6 +308,7 @@ for name in ("raw", "reader"):  # raw first: no zenoh thread has a kept state ye
         reader.close()
     out[name] = seen
 out["main"] = threading.get_ident()
+out["runtime"] = os.environ.get("ZENOH_RUNTIME")
 b.close()
 a.close()
 print(json.dumps(out))
@@ -325,6 +331,25 @@ def test_callbacks_keep_their_thread_state() -> None:
     assert not any(seen for _, seen in raw)
     # only the first callback on each zenoh thread finds the local unset
     assert sum(not seen for _, seen in kept) == len({ident for ident, _ in kept})
+
+
+@pytest.mark.parametrize("preset", [None, "(rx:(worker_threads:2))"])
+def test_a_tuned_service_receives_on_one_thread(preset: str | None) -> None:
+    """``tune_process`` (every stepped service) leaves zenoh one receive thread, so all callbacks run on
+    it; a ``ZENOH_RUNTIME`` the user set is kept as it is."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if preset is not None:
+        env["ZENOH_RUNTIME"] = preset
+    p = subprocess.run([sys.executable, "-c", THREAD_STATE_PROBE, str(free_port()), "tuned"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=40, env=env)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout)
+    threads = {ident for ident, _ in got["raw"] + got["reader"]}
+    if preset is None:
+        assert got["runtime"] == ONE_RX_THREAD
+        assert len(threads) == 1
+    else:
+        assert got["runtime"] == preset
 
 
 def test_liveliness_tokens_come_and_go(pair: tuple[Any, Any, str]) -> None:

@@ -32,6 +32,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -54,6 +55,7 @@ from shared.runtime import CLOCKS, ENV_PARENT, StopFlag, stop_on_signals
 
 LAUNCHER = "launcher"  # the liveliness name of shipsync up itself (the clock waits for it)
 VIEWER_MODES = ("spawn", "web", "save", "none")
+CHECK_S = 0.05  # the launcher looks at signals and deaths at least this often
 _MODULES: dict[str, list[str]] = {
     "plant-main": ["services.plant", "--ship", "main"],
     "plant-supply": ["services.plant", "--ship", "supply"],
@@ -445,11 +447,9 @@ def run(args: argparse.Namespace) -> int:
             dt = sc.dt
             finished_at: float | None = None
             while True:
-                while True:
-                    try:
-                        suffix, sample = events.get(timeout=0.05)
-                    except queue.Empty:
-                        break
+                # a launcher that lags behind the states (on a busy machine the queue never runs dry)
+                # must still see a signal and a death in time
+                for suffix, sample in drain(events, CHECK_S):
                     r = reader.decode(suffix, sample)
                     msg = r.msg
                     if msg is None:
@@ -521,6 +521,16 @@ def _announce(session: Any, run_id: str, dt: float, stop: StopFlag) -> None:
         start_realtime(writer, ClockOptions(last_tick=0, dt=dt), stop)
     finally:
         writer.close()
+
+
+def drain(events: queue.SimpleQueue[Any], budget_s: float) -> Iterator[Any]:
+    """The queued events, as they come, for at most ``budget_s`` (less when the queue runs dry)."""
+    until = time.monotonic() + budget_s
+    while (left := until - time.monotonic()) > 0:
+        try:
+            yield events.get(timeout=left)
+        except queue.Empty:
+            return
 
 
 def _check_deaths(launcher: Launcher) -> None:

@@ -173,6 +173,39 @@ def test_a_killed_service_is_detected_named_and_the_rest_stopped(tmp_path: Path)
         kill_tree(p)
 
 
+def test_drain_ends_within_its_budget_while_the_queue_never_runs_dry() -> None:
+    """The launcher's loop over arrived states hands back to its signal and death checks every
+    ``CHECK_S`` even when states arrive faster than it decodes them."""
+    from services.up import drain
+
+    q: queue.SimpleQueue[int] = queue.SimpleQueue()
+    feeding = threading.Event()
+    stop = threading.Event()
+
+    def feed() -> None:
+        i = 0
+        while not stop.is_set():
+            q.put(i)
+            i += 1
+            feeding.set()
+            time.sleep(0)
+
+    t = threading.Thread(target=feed, daemon=True)
+    t.start()
+    try:
+        assert feeding.wait(5.0)
+        got = list(drain(q, 0.05))  # the feeder never pauses that long: only the budget ends it
+        assert got and got == list(range(got[0], got[0] + len(got)))
+        assert t.is_alive()  # it ended on its budget, not because the feeder stopped
+    finally:
+        stop.set()
+        t.join(5.0)
+    list(drain(q, 0.2))  # the rest; then a queue that runs dry: every queued event, in order, then the end
+    for i in range(3):
+        q.put(100 + i)
+    assert list(drain(q, 0.2)) == [100, 101, 102]
+
+
 @pytest.mark.timeout(180)
 def test_two_run_ids_on_one_bus_do_not_mix(tmp_path: Path) -> None:
     port = free_port()

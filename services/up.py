@@ -92,6 +92,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spin-us", type=nonneg("microseconds"), default=0.0, metavar="US",
                         help="real time: the stepped services spin the last US µs before each deadline "
                              "(default 0; with --rt-priority, 200 keeps wake-ups within tens of µs)")
+    parser.add_argument("--keep-cpus-awake", action="store_true",
+                        help="real time: one idle-priority busy loop per CPU (services.awake) so that no "
+                             "CPU halts between steps; for a machine dedicated to the run")
     g = parser.add_argument_group("faults (docs/FAULTS.md)")
     g.add_argument("--fault", action="append", default=[], type=_fault_arg, metavar="KIND,key=GLOB,...",
                    help="inject a fault, e.g. drop,key=meas/*,p=0.3 (repeatable; given to every stepped "
@@ -390,6 +393,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
     if args.speed is not None and not args.speed > 0:
         raise UserError(f"--speed {args.speed}: must be > 0")
+    if args.keep_cpus_awake and args.clock != "realtime":
+        raise UserError("--keep-cpus-awake is for --clock realtime (lockstep keeps the CPUs busy anyway)")
     sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration, seed=args.seed)
     run_id = args.run_id or f"{sc.name}-{secrets.token_hex(3)}"
     if args.run_id is None and run_id == DEFAULT_RUN_ID:  # pragma: no cover - a scenario named so
@@ -410,7 +415,10 @@ def run(args: argparse.Namespace) -> int:
         env.setdefault(var, "1")
     launcher.env = env
     code = 0
-    with stop_on_signals(stop), open_session(mine) as session:
+    awake = keep_cpus_awake(env) if args.keep_cpus_awake else []
+    if awake:
+        launcher.say(f"keeping {len(awake)} CPUs awake (services.awake, SCHED_IDLE)")
+    with _ended(awake), stop_on_signals(stop), open_session(mine) as session:
         events: queue.SimpleQueue[Any] = queue.SimpleQueue()
         from shared.validate import validator_for  # what is not a real state or estimate is not measured
 
@@ -506,10 +514,35 @@ def run(args: argparse.Namespace) -> int:
             alive.close()
             reader.close()
             bus = {"run_id": run_id, "clock": args.clock, "alive_s": alive_s, "first_step_s": first_step_s,
+                   "awake_pids": [p.pid for p in awake],
                    "services": _bus_stats(out, launcher.children),
                    "exit": {c.name: c.exit_code for c in launcher.children}}
             (out / "bus.json").write_text(json.dumps(bus, indent=1) + "\n", encoding="utf-8")
     return code
+
+
+def keep_cpus_awake(env: dict[str, str]) -> list[subprocess.Popen[bytes]]:
+    """One :mod:`services.awake` process per CPU this process may run on."""
+    return [subprocess.Popen([sys.executable, "-m", "services.awake", "--cpu", str(cpu)], env=env,
+                             stdin=subprocess.DEVNULL, process_group=0)
+            for cpu in sorted(os.sched_getaffinity(0))]
+
+
+@contextlib.contextmanager
+def _ended(procs: list[subprocess.Popen[bytes]]) -> Iterator[None]:
+    """Stop ``procs`` (by pid, SIGTERM then SIGKILL) however the block ends."""
+    try:
+        yield
+    finally:
+        for p in procs:
+            with contextlib.suppress(ProcessLookupError):
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=2.0)
 
 
 def _announce(session: Any, run_id: str, dt: float, stop: StopFlag) -> None:

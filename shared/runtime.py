@@ -2,13 +2,14 @@
 
 Real time. Tick ``k`` of a run falls at wall time ``epoch + k·dt/speed``; every service agrees on
 ``epoch`` (``--start-at``, or the run's start tick on ``clock/tick``, or the header of any message it
-receives, see :mod:`shared.bus`), so they agree on ``k`` and on sim time ``t_k = k·dt``. A service
-steps at ``epoch + k·dt/speed + phase``, an absolute deadline (no drift). The default phases put the
-chain sensor → observer → controller → plant a fraction of a millisecond apart
-(:func:`default_phase_s`), so a measurement reaches the thrusters within the same period; at its
-phase a service waits briefly (at most a quarter period, 5 ms) for this tick's message on an input
-produced earlier in the period (:func:`same_period_inputs`), so that a slow hop costs its own delay,
-not a period; the step then runs on the zenoh network thread as the last of them arrives. It measures
+receives, see :mod:`shared.bus`), so they agree on ``k`` and on sim time ``t_k = k·dt``. The
+sensors and the helm step at ``epoch + k·dt/speed + phase``, an absolute deadline (no drift; phases
+from :func:`default_phase_s`: sensors first, the helm after them). A service fed within the period
+(observer ← sensors, controller ← observer, plants ← controller/helm, :func:`same_period_inputs`)
+instead wakes :func:`arm_lead_s` ahead of its phase and steps the moment the last of this tick's
+inputs arrives, on the zenoh network thread, never before its phase: a measurement reaches the
+thrusters after the hops' own delays, with no fixed slot per hop to wait out. If an input does not
+come (:func:`input_wait_s`: 3/4 period past the phase, at most 5 ms), the loop steps on what is there. It measures
 the lateness of every wake-up (jitter), counts overruns (a step that ends after the next deadline;
 missed ticks are stepped late, never skipped, so the dynamics keep their time base), and on plants
 the latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and
@@ -63,18 +64,37 @@ if TYPE_CHECKING:
 CLOCKS: tuple[str, ...] = ("realtime", "lockstep")
 ENV_PARENT = "SHIPSYNC_PARENT_PID"  # set by ``shipsync up``: exit when that process goes away
 _WAKE = ("", None)  # queue sentinel: re-check the stop flag
-_PHASE_SLOTS = {"sensor": 0, "helm": 1, "observer": 1, "controller": 2, "plant": 3}
+_ORDER = {"sensor": 0, "helm": 1, "observer": 1, "controller": 2, "plant": 3}  # who feeds whom in a period
+_TIMED_SLOTS = {"sensor": 0, "helm": 1}  # the roles that step at their deadline, not on an input
+
+
+def _role(service: str) -> str:
+    return service.split("-", 1)[0]
 
 
 def _slot(service: str) -> int:
-    return _PHASE_SLOTS.get(service.split("-", 1)[0], 0)
+    return _ORDER.get(_role(service), 0)
 
 
 def default_phase_s(service: str, period_s: float) -> float:
-    """Offset of a service within the real-time period: sensor 0, observer/helm δ, controller 2δ,
-    plants 3δ with δ = min(0.5 ms, period/5), so measurement → thrust takes about 3δ."""
-    delta = min(0.5e-3, period_s / 5.0)
-    return _slot(service) * delta
+    """Offset of a service within the real-time period: sensors 0, helm δ = min(0.5 ms, period/5)
+    (after the sensors rather than beside them on a small machine). A service fed within the period
+    (observer, controller, plants) has phase 0: it steps as its inputs arrive, and never before the
+    period starts."""
+    return _TIMED_SLOTS.get(_role(service), 0) * min(0.5e-3, period_s / 5.0)
+
+
+def arm_lead_s(period_s: float) -> float:
+    """How far ahead of its phase a service fed within the period wakes to wait for its inputs:
+    min(1 ms, period/4). Its wake-up then falls while the machine is idle, not in the burst of the
+    sensors' steps, and the step itself runs on the arrival of the last input."""
+    return min(1e-3, period_s / 4.0)
+
+
+def input_wait_s(period_s: float) -> float:
+    """The longest wait past its phase for this tick's same-period inputs: min(5 ms, 3/4 period), so it
+    ends before the next tick's wake-up (:func:`arm_lead_s`); then the service steps on what is there."""
+    return min(5e-3, 0.75 * period_s)
 
 
 def producer_of(suffix: str) -> str | None:
@@ -300,6 +320,7 @@ class ServiceLoop:
         self.started = threading.Event()
         self.awaiting: list[str] = []  # inputs of tick ``k`` the loop waits for: the network thread steps k
         self.stepped_k = -1            # once they are all in
+        self.not_before_ns = 0         # ... but not before this (monotonic): the tick's phase
         self.step_began_ns = 0         # when the last step of either thread began (end of the input wait)
         # lockstep
         self.ticks: dict[int, Tick] = {}
@@ -406,7 +427,8 @@ class ServiceLoop:
             if suffix != TICK and r.msg is not None:
                 self._apply(r, self.k)
                 k = self.k
-                if self.awaiting and all(self.inbox_k.get(s, -1) >= k for s in self.awaiting):
+                if (self.awaiting and all(self.inbox_k.get(s, -1) >= k for s in self.awaiting)
+                        and time.monotonic_ns() >= self.not_before_ns):
                     # the last awaited input: step right here rather than wake the main thread to do it
                     # (one thread wake-up less per late hop, a tenth of a millisecond on a busy machine)
                     self.awaiting = []
@@ -447,14 +469,18 @@ class ServiceLoop:
         # an input produced earlier in the period is waited for (briefly) so that a slow hop costs its
         # own delay, not a whole period; measurements only on the ticks the sensors sample
         fresh = same_period_inputs(self.service, self.inputs)
-        wait_s = min(period_ns / 4e9, 5e-3) if o.fresh_wait_s is None else o.fresh_wait_s
+        wait_s = input_wait_s(period_ns / 1e9) if o.fresh_wait_s is None else o.fresh_wait_s
         wait_ns = round(wait_s * 1e9)
+        # fed within the period: wake ahead of the phase and step on arrival; the spin is for the
+        # services that step at their deadline (on the others it only takes a CPU from the chain)
+        lead_ns = round(arm_lead_s(period_ns / 1e9) * 1e9) if fresh and wait_ns else 0
+        spin_ns = 0 if lead_ns else round(o.spin_s * 1e9)
         every = max(1, o.sensor_every)
         stats, stop, arrival, inbox_k = self.stats, self.stop, self.arrival, self.inbox_k
-        spin_ns = round(o.spin_s * 1e9)
         stats.started_ns = stats.window_start_ns = time.monotonic_ns()
         while k <= o.last_tick and not stop:
-            deadline = mono_epoch + k * period_ns
+            phase_at = mono_epoch + k * period_ns  # the step: not before this
+            deadline = phase_at - lead_ns          # the wake-up
             left = deadline - spin_ns - time.monotonic_ns()
             if left > 0 and stop.wait(left / 1e9):
                 break
@@ -462,21 +488,23 @@ class ServiceLoop:
                 pass  # the last ``spin_ns`` spent awake: a sleep's wake-up is late by its own latency
             with arrival:
                 need = [s for s in fresh if k % every == 0 or not s.startswith("meas/")] if wait_ns else []
-                if need and any(inbox_k.get(s, -1) < k for s in need):
-                    self.k, self.awaiting = k, need  # the network thread steps when the last one is in
-                    until = woke + wait_ns
-                    while self.stepped_k < k:
-                        rest = until - time.monotonic_ns()
-                        if rest <= 0:
-                            break
-                        arrival.wait(rest / 1e9)
-                    self.awaiting = []
-                    if self.error is not None:
-                        raise self.error
-                if self.stepped_k < k:  # inputs in at the phase, or the wait ran out: step on what is here
+                until = phase_at + wait_ns if need else phase_at
+                # the network thread steps when the last one is in (after the phase); the loop steps
+                # if they were all in before the phase, when it comes, or when the wait runs out
+                self.k, self.awaiting, self.not_before_ns = k, need, phase_at
+                while self.stepped_k < k:
+                    now = time.monotonic_ns()
+                    ready = all(inbox_k.get(s, -1) >= k for s in need)
+                    if now >= until or (ready and now >= phase_at):
+                        break
+                    arrival.wait(((phase_at if ready else until) - now) / 1e9)
+                self.awaiting = []
+                if self.error is not None:
+                    raise self.error
+                if self.stepped_k < k:
                     self._step_realtime(k)
                 if need:
-                    stats.input_wait_ms.append((self.step_began_ns - woke) / 1e6)
+                    stats.input_wait_ms.append((self.step_began_ns - phase_at) / 1e6)
             stats.step((woke - deadline) / 1e6)
             if time.monotonic_ns() > deadline + period_ns:
                 stats.overrun()
@@ -653,12 +681,14 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_clock: str = "
     g.add_argument("--speed", type=_positive, default=1.0, metavar="X",
                    help="sim seconds per wall second (default 1)")
     g.add_argument("--phase-ms", type=float, default=None, metavar="MS",
-                   help="offset within the period (default: by role, sensor first, plant last)")
+                   help="offset within the period (default: by role: sensors 0, the helm after them; "
+                        "the services fed within the period step as their inputs arrive, not before it)")
     g.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run with SCHED_FIFO priority N (needs privileges; default off)")
     g.add_argument("--spin-us", type=nonneg("microseconds"), default=0.0, metavar="US",
                    help="sleep until US µs before each deadline and spin the rest: wake-ups on time to "
-                        "a few µs instead of the sleep's latency, for US µs of CPU a period (default 0)")
+                        "a few µs instead of the sleep's latency, for US µs of CPU a period; services "
+                        "that step on an input's arrival do not spin (default 0)")
     parser.add_argument("--stats", default=None, metavar="FILE",
                         help="write the run's step/jitter/latency statistics to FILE as JSON at exit")
     from shared.faults import add_fault_arguments

@@ -17,7 +17,9 @@ from shared.contract import Measurement
 from shared.runtime import (
     LoopOptions,
     StopFlag,
+    arm_lead_s,
     default_phase_s,
+    input_wait_s,
     percentile,
     producer_of,
     run_service,
@@ -50,12 +52,17 @@ class Ticker:
 
 def test_phases_put_the_chain_in_order() -> None:
     period = 0.01
-    order = ["sensor-main", "observer", "controller", "plant-supply"]
-    phases = [default_phase_s(s, period) for s in order]
-    assert phases == sorted(phases) and len(set(phases)) == 4
-    assert phases[-1] <= period / 2  # measurement → thrust within the same period
-    assert default_phase_s("helm", period) < default_phase_s("plant-main", period)
-    assert default_phase_s("plant-main", 0.002) < 0.002  # 500 Hz still fits
+    # the time-triggered roles: sensors first, the helm after them, both within the period
+    assert default_phase_s("sensor-main", period) == default_phase_s("sensor-supply", period) == 0.0
+    assert 0.0 < default_phase_s("helm", period) < period / 2
+    assert 0.0 < default_phase_s("helm", 0.002) < 0.002  # 500 Hz still fits
+    # the roles fed within the period step on arrival, never before the period starts ...
+    for s in ("observer", "controller", "plant-main", "plant-supply"):
+        assert default_phase_s(s, period) == 0.0
+    # ... wake ahead of it to wait, and give up waiting before the next tick's wake-up
+    for p in (0.1, 0.01, 0.002):
+        assert 0.0 < arm_lead_s(p) <= 1e-3 and 0.0 < input_wait_s(p) <= 5e-3
+        assert input_wait_s(p) + arm_lead_s(p) <= p
     assert producer_of("cmd/supply") == "controller" and producer_of("cmd/main") == "helm"
     assert same_period_inputs("observer", ("meas/main", "meas/supply")) == ("meas/main", "meas/supply")
     assert same_period_inputs("controller", ("est",)) == ("est",)
@@ -208,7 +215,8 @@ class Follower(Ticker):
 LATE_HZ, LATE_LAST, LATE_S, WAIT_S = 5.0, 5, 0.04, 0.08  # the input comes 40 ms after the phase
 
 
-def feed_late(node: Follower, stats: Path, skipped: int) -> tuple[list[Any], int, dict[int, int], float]:
+def feed_late(node: Follower, stats: Path, skipped: int,
+              late_s: float = LATE_S) -> tuple[list[Any], int, dict[int, int], float]:
     """Run ``node`` in real time on a loop thread and put its input ``late_s`` after its phase every tick
     but ``skipped``. Returns (what run_service returned or raised, loop thread id, put times, epoch)."""
     port = free_port()
@@ -238,7 +246,7 @@ def feed_late(node: Follower, stats: Path, skipped: int) -> tuple[list[Any], int
         time.sleep(0.2)  # routes settle (see shared.lockstep)
         assert time.time() < start, "the service took over 2 s to subscribe"
         for k in range(last + 1):
-            time.sleep(max(0.0, start + k / hz + phase + LATE_S - time.time()))
+            time.sleep(max(0.0, start + k / hz + phase + late_s - time.time()))
             if k != skipped and t.is_alive():
                 put_at[k] = time.time_ns()
                 w.publish("meas/main", Measurement(k / hz, "sensor-main", k + 1, "main", (0.0, 0.0, 0.0)),
@@ -265,6 +273,21 @@ def test_a_late_input_is_stepped_on_as_it_arrives(tmp_path: Path) -> None:
             assert thread != loop_id and seq == k + 1 and wall >= put_at[k], k
     stats = json.loads((tmp_path / "stats.json").read_text())
     assert stats["input_wait_p50_ms"] >= LATE_S * 1e3 - 2
+
+
+def test_a_service_fed_within_the_period_never_steps_before_its_phase(tmp_path: Path) -> None:
+    """It wakes ahead of its phase to wait for its input; an input that is in before the phase (a
+    sender's clock a little ahead) is stepped on at the phase, not at once on arrival."""
+    period = 1 / LATE_HZ
+    early = 0.7 * arm_lead_s(period)  # after the wake-up, before the phase
+    node = Follower()
+    result, _, put_at, start = feed_late(node, tmp_path / "stats.json", skipped=-1, late_s=-early)
+    phase = default_phase_s(node.service, period)
+    assert result == [0]
+    assert [s[0] for s in node.seen] == list(range(LATE_LAST + 1))
+    for k, wall, _thread, seq in node.seen:
+        assert seq == k + 1 and wall >= put_at[k], k  # on this tick's measurement
+        assert wall >= (start + k * period + phase) * 1e9 - 1e5, (k, (wall - put_at[k]) / 1e6)
 
 
 def test_a_step_that_fails_on_the_network_thread_ends_the_service(tmp_path: Path) -> None:

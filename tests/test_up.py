@@ -249,9 +249,9 @@ def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str,
     run = f"rt{os.getpid()}"
     with open_session(BusOptions(run_id="spy", listen=(hub,))) as session:
         spy = Spy(session)
-        # --spin-us: every real-time figure below is judged with the deadline spin on
+        # --spin-us, --keep-cpus-awake: every real-time figure below is judged with both on
         p = subprocess.Popen(up("--clock", "realtime", "--duration", "20", "--run-id", run, "--connect", hub,
-                                "--out", str(out), "--spin-us", "150", *QUIET),
+                                "--out", str(out), "--spin-us", "150", "--keep-cpus-awake", *QUIET),
                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             _, err = p.communicate(timeout=120)
@@ -295,6 +295,23 @@ def test_realtime_supply_ship_converges_as_in_one_process(realtime_run: dict[str
     for s in STEPPED:
         assert services[s]["steps"] == 201 and services[s]["rejected"] == 0, (s, services[s])
         assert services[s]["spin_us"] == 150.0 and services[s]["rt_priority"] == 0, (s, services[s])
+
+
+@pytest.mark.timeout(200)
+def test_the_cpus_are_kept_awake_for_the_run_and_released_after(realtime_run: dict[str, Any]) -> None:
+    assert realtime_run["code"] == 0, realtime_run["err"][-3000:]
+    pids = realtime_run["bus"]["awake_pids"]
+    assert len(pids) == len(os.sched_getaffinity(0)) and len(set(pids)) == len(pids)
+    assert f"keeping {len(pids)} CPUs awake" in realtime_run["err"]
+    for pid in pids:  # stopped by the launcher, not left spinning
+        assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE, pid
+
+
+def test_keep_cpus_awake_is_refused_in_lockstep(tmp_path: Path) -> None:
+    p = subprocess.run(up("--clock", "lockstep", "--keep-cpus-awake", "--out", str(tmp_path), *QUIET), cwd=REPO,
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "--keep-cpus-awake" in p.stderr and "realtime" in p.stderr, p.stderr
+    assert "awake" not in " ".join(c.cmdline()[-3:] for c in psutil.Process().children(recursive=True))
 
 
 def test_spin_us_must_be_a_non_negative_number() -> None:

@@ -19,8 +19,11 @@
   all services alive, and the first step seen.
 
 ``realtime`` runs twice at 100 Hz: as a user without privileges gets it (the defaults), and in the
-real-time configuration (``--rt-priority 10 --spin-us 200``: SCHED_FIFO, and the last 200 µs before each
-deadline spent spinning rather than in a sleep whose wake-up latency is the jitter); 500 Hz in the latter.
+real-time configuration (``--rt-priority 10 --spin-us 200 --keep-cpus-awake``: SCHED_FIFO, the last 200 µs
+before each deadline spent spinning rather than in a sleep whose wake-up latency is the jitter, and no CPU
+left to halt between steps); 500 Hz in the latter, and 100 Hz in it without ``--keep-cpus-awake`` for as
+long as the defaults run, for comparison (``--asleep``: the real-time configuration without it, and no
+comparison run).
 The lockstep runs' CPU time (all processes) gives ``cpu_floor``: the shortest tick this machine could run.
 Beside each real-time run a probe process (``--probe``) wakes every millisecond with the services'
 scheduling policy and records the wake-ups over 2 ms late: stalls of the machine. The services' overruns,
@@ -295,17 +298,19 @@ def stall_events(services: dict[str, Any], stalls: list[list[int]], period_s: fl
             "probe_stall_max_ms": max(((b - a) / 1e6 for a, b in stalls), default=0.0)}
 
 
-def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_us: float) -> dict[str, Any]:
+def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_us: float,
+                  awake: bool = False) -> dict[str, Any]:
     extra = ["--rt-priority", str(rt_priority)] if rt_priority else []
     extra += ["--spin-us", f"{spin_us:g}"] if spin_us else []
+    extra += ["--keep-cpus-awake"] if awake else []
     s0 = steal_ms()
     probe_out = tmp / f"probe-{hz:g}-{rt_priority}.json"
     # the probe outlasts the run (start-up and shut-down take a second or two)
     watcher = subprocess.Popen([PY, "-m", "benchmarks.bench_bus", "--probe", "--seconds", repr(seconds + 4.0),
                                 "--rt-priority", str(rt_priority), "--out", str(probe_out)], cwd=ROOT)
     try:
-        bus = run_up(rated_scenario(tmp, hz), "realtime", seconds, tmp / f"rt{hz:g}-{rt_priority}-{spin_us:g}",
-                     extra)
+        bus = run_up(rated_scenario(tmp, hz), "realtime", seconds,
+                     tmp / f"rt{hz:g}-{rt_priority}-{spin_us:g}-{int(awake)}", extra)
     finally:
         watcher.wait(timeout=seconds + 60)
     s1 = steal_ms()
@@ -322,7 +327,7 @@ def realtime_once(hz: float, seconds: float, tmp: Path, rt_priority: int, spin_u
         "jitter_max_ms_worst": max(v["jitter_max_ms"] for v in per.values()),
         "overruns_total": sum(v["overruns"] for v in per.values()),
         "latency": {k: plant[k] for k in ("latency_n", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")},
-        "rt_priority": rt_priority, "spin_us": spin_us, "command": bus["command"],
+        "rt_priority": rt_priority, "spin_us": spin_us, "keep_cpus_awake": awake, "command": bus["command"],
         # machine-wide stalls (every service overruns in the same period) show up here, not in shipsync
         "steal_ms": None if s0 is None or s1 is None else s1 - s0,
         "stalls": stall_events(services, stalls, 1.0 / hz) if watcher.returncode == 0 else None,
@@ -344,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="real-time configuration: SCHED_FIFO priority of the services (default 10)")
     ap.add_argument("--spin-us", type=float, default=200.0,
                     help="real-time configuration: deadline spin of the services, µs (default 200)")
+    ap.add_argument("--asleep", action="store_true",
+                    help="real-time configuration without --keep-cpus-awake (default: with it)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--plain", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
@@ -399,13 +406,18 @@ def main(argv: list[str] | None = None) -> int:
         result["startup_first_step_s"] = median([p["lockstep"]["first_step_s"] for p in pairs])
         result["realtime"] = {}
         # the default (no privileges) and the real-time configuration a control deployment would use
-        rt = (a.rt_priority, a.spin_us)
-        for name, hz, secs, (prio, spin) in (("100hz", 100.0, a.rt_defaults_seconds, (0, 0.0)),
-                                             ("100hz-rt", 100.0, a.rt_seconds, rt),
-                                             ("500hz-rt", 500.0, a.rt500_seconds, rt)):
-            log(f"bench_bus: real time at {hz:g} Hz for {secs:g} s (rt priority {prio}, spin {spin:g} µs)")
+        # ... and, beside it for one minute, the same without the CPUs kept awake (what that part buys)
+        rt = (a.rt_priority, a.spin_us, not a.asleep)
+        runs = [("100hz", 100.0, a.rt_defaults_seconds, (0, 0.0, False)), ("100hz-rt", 100.0, a.rt_seconds, rt),
+                ("500hz-rt", 500.0, a.rt500_seconds, rt)]
+        if not a.asleep:
+            runs.insert(2, ("100hz-rt-asleep", 100.0, a.rt_defaults_seconds, (a.rt_priority, a.spin_us, False)))
+        for name, hz, secs, (prio, spin, awake) in runs:
+            log(f"bench_bus: real time at {hz:g} Hz for {secs:g} s (rt priority {prio}, spin {spin:g} µs, "
+                f"CPUs kept awake: {awake})")
             try:
-                result["realtime"][name] = realtime_once(hz, secs, tmp, prio, spin)
+                result["realtime"][name] = realtime_once(hz, secs, tmp, prio, spin, awake)
+                result["realtime"][name]["reference"] = name == "100hz-rt-asleep"
             except RuntimeError as exc:  # SCHED_FIFO refused (no privileges): say so in the report
                 result["realtime"][name] = {"hz": hz, "rt_priority": prio, "spin_us": spin, "error": str(exc)}
     emit(result)

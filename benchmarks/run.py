@@ -435,15 +435,18 @@ def render_bus(d: dict[str, Any]) -> Section:
     for rt in d.get("realtime", {}).values():
         hz = rt["hz"]
         hzs = f"{hz:g}"
+        awake = ", CPUs kept awake" if rt.get("keep_cpus_awake") else (
+            ", CPUs not kept awake (for comparison)" if rt.get("reference") else "")
         config = (f"real-time configuration: SCHED_FIFO {rt['rt_priority']}, {rt['spin_us']:g} µs deadline spin"
-                  if rt.get("rt_priority") else "defaults, no privileges")
+                  f"{awake}" if rt.get("rt_priority") else "defaults, no privileges")
         if "error" in rt:
             s.body += [f"**Real time at {hzs} Hz** ({config}): not run here: {rt['error']}", ""]
             continue
         lat = rt["latency"]
         # the targets are judged on the real-time configuration; the defaults are reported beside it
-        gated = hz == 100.0 and bool(rt.get("rt_priority"))
-        label = f"{hzs} Hz ({'real-time configuration' if rt.get('rt_priority') else 'defaults'})"
+        gated = hz == 100.0 and bool(rt.get("rt_priority")) and not rt.get("reference")
+        label = f"{hzs} Hz ({'real-time configuration' if rt.get('rt_priority') else 'defaults'}" + (
+            ", CPUs not kept awake)" if rt.get("reference") else ")")
         s.body += [f"**Real time at {hzs} Hz**, {config}, for {f3(rt['seconds'], 's')} (`{rt['command']}`): wake-up "
                    f"lateness against the absolute deadlines per service; measurement → applied thrust on "
                    f"plant-supply p50 / p99 / max {f3(lat['latency_p50_ms'])} / {f3(lat['latency_p99_ms'])} / "

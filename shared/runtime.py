@@ -9,8 +9,9 @@ from :func:`default_phase_s`: sensors first, the helm after them). A service fed
 instead wakes :func:`arm_lead_s` ahead of its phase and steps the moment the last of this tick's
 inputs arrives, on the zenoh network thread, never before its phase: a measurement reaches the
 thrusters after the hops' own delays, with no fixed slot per hop to wait out. If an input does not
-come (:func:`input_wait_s`: 3/4 period past the phase, at most 5 ms), the loop steps on what is there. It measures
-the lateness of every wake-up (jitter), counts overruns (a step that ends after the next deadline;
+come (:func:`input_wait_s`: at most 5 ms past the phase, less at high rates), the loop steps on what
+is there. It measures
+the lateness of every wake-up (jitter), counts overruns (a step that ends after the next tick's phase;
 missed ticks are stepped late, never skipped, so the dynamics keep their time base), and on plants
 the latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and
 controller) to the moment the plant applies the thrust.
@@ -86,15 +87,16 @@ def default_phase_s(service: str, period_s: float) -> float:
 
 def arm_lead_s(period_s: float) -> float:
     """How far ahead of its phase a service fed within the period wakes to wait for its inputs:
-    min(1 ms, period/4). Its wake-up then falls while the machine is idle, not in the burst of the
+    min(1 ms, period/10). Its wake-up then falls while the machine is idle, not in the burst of the
     sensors' steps, and the step itself runs on the arrival of the last input."""
-    return min(1e-3, period_s / 4.0)
+    return min(1e-3, period_s / 10.0)
 
 
 def input_wait_s(period_s: float) -> float:
-    """The longest wait past its phase for this tick's same-period inputs: min(5 ms, 3/4 period), so it
-    ends before the next tick's wake-up (:func:`arm_lead_s`); then the service steps on what is there."""
-    return min(5e-3, 0.75 * period_s)
+    """The longest wait past its phase for this tick's same-period inputs: min(5 ms, period − 2 leads),
+    so that it ends a lead before the next tick's wake-up (:func:`arm_lead_s`); then the service steps
+    on what is there. At 500 Hz that is 1.6 ms, all but the last 0.4 ms of the period."""
+    return min(5e-3, period_s - 2.0 * arm_lead_s(period_s))
 
 
 def producer_of(suffix: str) -> str | None:
@@ -506,7 +508,7 @@ class ServiceLoop:
                 if need:
                     stats.input_wait_ms.append((self.step_began_ns - phase_at) / 1e6)
             stats.step((woke - deadline) / 1e6)
-            if time.monotonic_ns() > deadline + period_ns:
+            if time.monotonic_ns() > phase_at + period_ns:  # past the next tick's phase
                 stats.overrun()
             k += 1
         self._finish()

@@ -14,15 +14,11 @@ Subscribes to nothing, publishes nothing (no zenoh session).
 from __future__ import annotations
 
 import argparse
-import ctypes
-import ctypes.util
 import os
-import signal
 import sys
 
 from shared.errors import UserError
 
-_PR_SET_PDEATHSIG = 1
 _SPINS = 200_000  # loop turns between two looks at the parent (a few ms)
 
 
@@ -33,9 +29,11 @@ def keep_awake(cpu: int, parent: int) -> int:
     except (OSError, ValueError) as exc:
         raise UserError(f"--cpu {cpu}: cannot run there: {exc}") from None
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # needs no privileges
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)  # the kernel ends us if the parent dies
-    while os.getppid() == parent:  # and if it died before the prctl
+    # imported once at idle priority: the services are starting beside us
+    from shared.runtime import exit_with_parent
+
+    exit_with_parent()  # under ``shipsync up``: the kernel ends us if the launcher dies
+    while os.getppid() == parent:  # and, whoever started us, once the parent is gone
         for _ in range(_SPINS):
             pass
     return 0

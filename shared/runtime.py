@@ -10,10 +10,9 @@ instead wakes :func:`arm_lead_s` ahead of its phase and steps the moment the las
 inputs arrives, on the zenoh network thread, never before its phase: a measurement reaches the
 thrusters after the hops' own delays, with no fixed slot per hop to wait out. If an input does not
 come (:func:`input_wait_s`: at most 5 ms past the phase, less at high rates), the loop steps on what
-is there. It measures
-the lateness of every wake-up (jitter), counts overruns (a step that ends after the next tick's phase;
-missed ticks are stepped late, never skipped, so the dynamics keep their time base), and on plants
-the latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and
+is there. It measures the lateness of every wake-up (jitter), counts overruns (a step that ends
+after the next tick's phase; missed ticks are stepped late, never skipped, so the dynamics keep their
+time base), and on plants the latency from measurement (``origin_ns`` stamped by the sensor, carried by observer and
 controller) to the moment the plant applies the thrust.
 
 Lockstep (see :mod:`shared.lockstep`). The service waits for ``Tick k``, then for every ``(key, seq)``

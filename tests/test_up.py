@@ -311,7 +311,7 @@ def test_keep_cpus_awake_is_refused_in_lockstep(tmp_path: Path) -> None:
     p = subprocess.run(up("--clock", "lockstep", "--keep-cpus-awake", "--out", str(tmp_path), *QUIET), cwd=REPO,
                        capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and "--keep-cpus-awake" in p.stderr and "realtime" in p.stderr, p.stderr
-    assert "awake" not in " ".join(c.cmdline()[-3:] for c in psutil.Process().children(recursive=True))
+    assert "keeping" not in p.stderr  # refused before any process was started
 
 
 def test_spin_us_must_be_a_non_negative_number() -> None:

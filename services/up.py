@@ -418,7 +418,7 @@ def run(args: argparse.Namespace) -> int:
     awake = keep_cpus_awake(env) if args.keep_cpus_awake else []
     if awake:
         launcher.say(f"keeping {len(awake)} CPUs awake (services.awake, SCHED_IDLE)")
-    with _ended(awake), stop_on_signals(stop), open_session(mine) as session:
+    with _stopped_after(launcher, awake), stop_on_signals(stop), open_session(mine) as session:
         events: queue.SimpleQueue[Any] = queue.SimpleQueue()
         from shared.validate import validator_for  # what is not a real state or estimate is not measured
 
@@ -514,35 +514,31 @@ def run(args: argparse.Namespace) -> int:
             alive.close()
             reader.close()
             bus = {"run_id": run_id, "clock": args.clock, "alive_s": alive_s, "first_step_s": first_step_s,
-                   "awake_pids": [p.pid for p in awake],
+                   "awake_pids": [c.proc.pid for c in awake if c.proc is not None],
                    "services": _bus_stats(out, launcher.children),
                    "exit": {c.name: c.exit_code for c in launcher.children}}
             (out / "bus.json").write_text(json.dumps(bus, indent=1) + "\n", encoding="utf-8")
     return code
 
 
-def keep_cpus_awake(env: dict[str, str]) -> list[subprocess.Popen[bytes]]:
-    """One :mod:`services.awake` process per CPU this process may run on."""
-    return [subprocess.Popen([sys.executable, "-m", "services.awake", "--cpu", str(cpu)], env=env,
-                             stdin=subprocess.DEVNULL, process_group=0)
-            for cpu in sorted(os.sched_getaffinity(0))]
+def keep_cpus_awake(env: dict[str, str]) -> list[Child]:
+    """One :mod:`services.awake` process per CPU this process may run on (no log, no liveliness)."""
+    kids = []
+    for cpu in sorted(os.sched_getaffinity(0)):
+        argv = [sys.executable, "-m", "services.awake", "--cpu", str(cpu)]
+        kids.append(Child(f"awake-{cpu}", argv, False, proc=subprocess.Popen(
+            argv, env=env, stdin=subprocess.DEVNULL, text=True, process_group=0)))
+    return kids
 
 
 @contextlib.contextmanager
-def _ended(procs: list[subprocess.Popen[bytes]]) -> Iterator[None]:
-    """Stop ``procs`` (by pid, SIGTERM then SIGKILL) however the block ends."""
+def _stopped_after(launcher: Launcher, group: list[Child]) -> Iterator[None]:
+    """Stop ``group`` by pid (SIGTERM, then SIGKILL) however the block ends."""
     try:
         yield
     finally:
-        for p in procs:
-            with contextlib.suppress(ProcessLookupError):
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=2.0)
+        launcher.stop_children(group, signal.SIGTERM, 2.0)
+        launcher.stop_children(group, signal.SIGKILL, 2.0)
 
 
 def _announce(session: Any, run_id: str, dt: float, stop: StopFlag) -> None:

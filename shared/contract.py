@@ -496,8 +496,113 @@ def _decoder(kind: str) -> Any:
     return scope["dec"]
 
 
-def decode(kind: str, payload: bytes) -> Any:
-    """Protobuf bytes → dataclass message. Raises :class:`ContractError` naming what is wrong."""
+def _varint_at(b: bytes, i: int) -> tuple[int, int]:
+    """A varint of two or more bytes at ``b[i]``, as protobuf reads an ``int64``: (value, next index).
+    Raises IndexError past the end; more than ten bytes is not a varint (ValueError)."""
+    v = shift = 0
+    for j in range(i, i + 10):
+        c = b[j]
+        v |= (c & 0x7F) << shift
+        if c < 0x80:
+            v &= (1 << 64) - 1
+            return (v - (1 << 64) if v >> 63 else v), j + 1
+        shift += 7
+    raise ValueError("varint longer than ten bytes")
+
+
+@cache
+def _fast_decoder(kind: str) -> Any:
+    """Protobuf bytes → dataclass for the layout :func:`_encoder` writes, without the protobuf runtime.
+
+    Our encoder writes every field, in field order, zeros included, so a message of ``kind`` is a fixed
+    sequence of runs: fixed-size fields (doubles, sfixed64 times, booleans, Dof3 sub-messages) whose tag
+    bytes come out of one ``struct`` call (compared with the expected tuple) and their values out of a
+    second, and between the runs varints and strings read in line. Anything else (fields omitted or
+    repeated, unknown fields, a string over 127 bytes, a boolean that is not 0 or 1, …) returns None and
+    goes to the protobuf parse, which is the reference: the two agree on every payload the fast path
+    accepts (tests check it on fuzzed bytes and on every one-byte change of a message). Hot, it takes
+    about half the time of the parse and the attribute reads; on a cold hop a fifth less. Kinds with
+    KeySeq lists (the clock's) have no fast path.
+    """
+    specs = [(n, f.name, _field_kind(str(f.type))) for n, f in enumerate(fields(MESSAGES[kind]), start=1)]
+    if any(k == "KeySeq[]" for _, _, k in specs):
+        return None
+    scope: dict[str, Any] = {"DC": MESSAGES[kind], "_varint_at": _varint_at}
+    lines = ["def dec(b):", "    i = 0"]
+    run: dict[str, Any] = {"fmt": "", "tags": "", "want": (), "names": [], "post": []}
+    args: list[str] = []
+    counter = [0]
+
+    def const(value: Any) -> str:
+        counter[0] += 1
+        name = f"_C{counter[0]}"
+        scope[name] = value
+        return name
+
+    def fixed(tag: bytes, fmt: str, size: int, names: list[str]) -> None:
+        run["fmt"] += f"{len(tag)}x{fmt}"
+        run["tags"] += f"{len(tag)}B{size}x"
+        run["want"] += tuple(tag)
+        run["names"] += names
+
+    def flush() -> None:
+        if not run["fmt"]:
+            return
+        values, tags = struct.Struct("<" + run["fmt"]), struct.Struct("<" + run["tags"])
+        lines.append(f"    if {const(tags)}.unpack_from(b, i) != {const(run['want'])}:")
+        lines.append("        return None")
+        lines.append(f"    {', '.join(run['names'])}, = {const(values)}.unpack_from(b, i)")
+        lines.extend(run["post"])
+        lines.append(f"    i += {values.size}")
+        run.update(fmt="", tags="", want=(), names=[], post=[])
+
+    for number, name, k in specs:
+        tag = _tag(number, {"double": 1, "sfixed64": 1, "bool": 0, "int64": 0}.get(k, 2))
+        if k == "double":
+            fixed(tag, "d", 8, [name])
+            args.append(name)
+        elif k == "sfixed64":
+            fixed(tag, "q", 8, [name])
+            args.append(name)
+        elif k == "bool":
+            fixed(tag, "B", 1, [name])
+            run["post"].append(f"    if {name} > 1:\n        return None")
+            args.append(f"{name} == 1")
+        elif k == "Dof3":
+            names = [f"{name}_{c}" for c in "xyz"]
+            run["fmt"] += f"{len(tag) + 2}xd1xd1xd"  # tag, length 27, then x, y, yaw with their tags
+            run["tags"] += f"{len(tag) + 2}B8xB8xB8x"
+            run["want"] += (*tag, 27, 0x09, 0x11, 0x19)
+            run["names"] += names
+            args.append(f"({', '.join(names)})")
+        else:  # a varint or a string: read in line
+            flush()
+            t = const(tag)
+            lines.append(f"    if not b.startswith({t}, i):")
+            lines.append("        return None")
+            lines.append(f"    c = b[i + {len(tag)}]")
+            if k == "int64":
+                lines.append("    if c < 0x80:")
+                lines.append(f"        {name}, i = c, i + {len(tag) + 1}")
+                lines.append("    else:")
+                lines.append(f"        {name}, i = _varint_at(b, i + {len(tag)})")
+            else:
+                lines.append("    if c >= 0x80:")
+                lines.append("        return None")
+                lines.append(f"    i += {len(tag) + 1}")
+                lines.append(f"    {name} = b[i:i + c].decode()")
+                lines.append("    i += c")
+            args.append(name)
+    flush()
+    lines.append("    if i != len(b):")
+    lines.append("        return None")
+    lines.append(f"    return DC({', '.join(args)})")
+    exec("\n".join(lines), scope)  # source built from our own dataclass field names
+    return scope["dec"]
+
+
+def _decode_protobuf(kind: str, payload: bytes) -> Any:
+    """The reference decode: the protobuf runtime's parse, then the fields into the dataclass."""
     p = proto_class(kind)()
     try:
         p.ParseFromString(bytes(payload))
@@ -506,6 +611,24 @@ def decode(kind: str, payload: bytes) -> Any:
     if kind == POSE_KIND:
         return p
     return _decoder(kind)(p)
+
+
+def decode(kind: str, payload: bytes) -> Any:
+    """Protobuf bytes → dataclass message. Raises :class:`ContractError` naming what is wrong.
+
+    Our own layout is read by :func:`_fast_decoder`; every other payload, including every malformed one,
+    by the protobuf runtime."""
+    fast = _fast_decoder(kind) if kind != POSE_KIND else None
+    if fast is not None:
+        if type(payload) is not bytes:  # a memoryview or bytearray from a log reader
+            payload = bytes(payload)
+        try:
+            msg = fast(payload)
+        except (IndexError, ValueError, struct.error):  # UnicodeDecodeError is a ValueError
+            msg = None
+        if msg is not None:
+            return msg
+    return _decode_protobuf(kind, payload)
 
 
 def pose_msg(state: ShipState) -> PoseMsg:

@@ -20,6 +20,8 @@ from shared.contract import (
     KeySeq,
     PoseMsg,
     ShipState,
+    _decode_protobuf,
+    _fast_decoder,
     decode,
     descriptor_set,
     encode,
@@ -148,6 +150,86 @@ def test_bad_run_ids_rejected(bad: str) -> None:
 def test_suffix_of_another_run_is_rejected() -> None:
     with pytest.raises(ContractError, match="not under"):
         suffix_of("a", "shipsync/b/est")
+
+
+FAST_KINDS = sorted(k for k in MESSAGES if _fast_decoder(k) is not None)
+
+
+def test_the_fast_path_covers_every_kind_but_the_clocks() -> None:
+    assert set(MESSAGES) - set(FAST_KINDS) == {"Tick", "Ack"}  # the two with KeySeq lists
+
+
+def _outcome(kind: str, payload: bytes, dec: Any) -> bytes | str:
+    """What a decoder makes of a payload, comparable bit for bit (NaNs included): our encoding of the
+    message, or the error's class."""
+    try:
+        return encode(dec(kind, payload))
+    except ContractError:
+        return "ContractError"
+
+
+@pytest.mark.parametrize("kind", FAST_KINDS)
+@given(data=st.data())
+@SETTINGS
+def test_the_fast_path_reads_our_own_layout(kind: str, data: st.DataObject) -> None:
+    msg = data.draw(message_of(kind))
+    payload = encode(msg)
+    assert _fast_decoder(kind)(payload) == msg  # taken, not fallen back from
+    assert _decode_protobuf(kind, payload) == msg
+
+
+@pytest.mark.parametrize("kind", FAST_KINDS)
+@given(data=st.data())
+@settings(max_examples=300, deadline=None)
+def test_decode_agrees_with_the_protobuf_runtime_on_any_bytes(kind: str, data: st.DataObject) -> None:
+    """Flipped, cut, inserted and appended bytes: the fast path either declines or gives what the
+    protobuf parse gives, and a payload protobuf refuses is refused."""
+    payload = bytearray(encode(data.draw(message_of(kind))))
+    for _ in range(data.draw(st.integers(1, 3))):
+        op = data.draw(st.sampled_from(["flip", "cut", "insert", "append"]))
+        at = data.draw(st.integers(0, max(0, len(payload) - 1)))
+        if op == "flip" and payload:
+            payload[at] ^= 1 << data.draw(st.integers(0, 7))
+        elif op == "cut":
+            del payload[at:]
+        elif op == "insert":
+            payload[at:at] = data.draw(st.binary(min_size=1, max_size=4))
+        else:
+            payload += data.draw(st.binary(min_size=1, max_size=12))
+    raw = bytes(payload)
+    assert _outcome(kind, raw, decode) == _outcome(kind, raw, _decode_protobuf)
+
+
+@pytest.mark.parametrize("kind", FAST_KINDS)
+def test_decode_agrees_with_the_protobuf_runtime_on_every_one_byte_change(kind: str) -> None:
+    """Every byte of a message set to values that matter to a varint, a tag or a boolean."""
+    cls = MESSAGES[kind]
+    sample = {"float": 1.5, "int": 300, "Nanos": 7, "str": "plant-main", "bool": True, "Vec3": (1.0, -2.0, 3.0)}
+    payload = encode(cls(**{f.name: sample[str(f.type)] for f in fields(cls)}))
+    for at, old in enumerate(payload):
+        for new in {0, 1, 2, 0x7F, 0x80, 0xFF, old ^ 0x01, old ^ 0x80} - {old}:
+            raw = payload[:at] + bytes((new,)) + payload[at + 1:]
+            assert _outcome(kind, raw, decode) == _outcome(kind, raw, _decode_protobuf), (at, new)
+
+
+@pytest.mark.parametrize("kind", FAST_KINDS)
+@given(data=st.data())
+@SETTINGS
+def test_a_payload_of_another_writer_decodes_through_the_fallback(kind: str, data: st.DataObject) -> None:
+    """The protobuf runtime leaves zero fields out (proto3), so its bytes are not our layout."""
+    from shared.contract import proto_class
+
+    msg = data.draw(message_of(kind))
+    p = proto_class(kind)()
+    for f in fields(msg):
+        v = getattr(msg, f.name)
+        if isinstance(v, tuple):
+            sub = getattr(p, f.name)
+            sub.x, sub.y, sub.yaw = v
+        else:
+            setattr(p, f.name, v)
+    assert decode(kind, p.SerializeToString()) == msg
+    assert decode(kind, memoryview(encode(msg))) == msg  # a log reader's buffer
 
 
 def test_decode_garbage_is_a_contract_error() -> None:

@@ -487,6 +487,20 @@ class Reader:
                 return self._reject(suffix, seq, k, epoch, now, f"{suffix}: {why}")
         return Received(suffix, msg, seq, k, epoch, now)
 
+    def warm(self, suffix: str, sample: Any) -> None:
+        """The path of :meth:`decode` on a sample it accepted before, for its effect on the caches only:
+        nothing is counted and the validator's state is untouched (see ``ServiceLoop.warm``)."""
+        att = sample.attachment
+        if att is not None and len(raw := att.to_bytes()) == HEADER.size:
+            HEADER.unpack(raw)
+        kind = self._kinds.get(suffix) or kind_for_suffix(suffix)
+        msg = decode(kind, sample.payload.to_bytes())
+        if kind != POSE_KIND:
+            finite(msg)
+        warm = getattr(self.validator, "warm", None)
+        if warm is not None:
+            warm(suffix, msg)
+
     def _reject(self, suffix: str, seq: int, k: int, epoch: int, now: int, reason: str) -> Received:
         self.rejected += 1
         self.last_reject = reason

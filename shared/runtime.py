@@ -4,8 +4,8 @@ Real time. Tick ``k`` of a run falls at wall time ``epoch + k·dt/speed``; every
 ``epoch`` (``--start-at``, or the run's start tick on ``clock/tick``, or the header of any message it
 receives, see :mod:`shared.bus`), so they agree on ``k`` and on sim time ``t_k = k·dt``. The
 sensors and the helm step at ``epoch + k·dt/speed + phase``, an absolute deadline (no drift; phases
-from :func:`default_phase_s`: sensors first, the helm after them). A service fed within the period
-(observer ← sensors, controller ← observer, plants ← controller/helm, :func:`same_period_inputs`)
+from :func:`default_phase_s`: sensors first, the helm after the supply ship's chain). A service fed
+within the period (observer ← sensors, controller ← observer, plants ← controller/helm, :func:`same_period_inputs`)
 instead wakes :func:`arm_lead_s` ahead of its phase and steps the moment the last of this tick's
 inputs arrives, on the zenoh network thread, never before its phase: a measurement reaches the
 thrusters after the hops' own delays, with no fixed slot per hop to wait out. If an input does not
@@ -65,7 +65,6 @@ CLOCKS: tuple[str, ...] = ("realtime", "lockstep")
 ENV_PARENT = "SHIPSYNC_PARENT_PID"  # set by ``shipsync up``: exit when that process goes away
 _WAKE = ("", None)  # queue sentinel: re-check the stop flag
 _ORDER = {"sensor": 0, "helm": 1, "observer": 1, "controller": 2, "plant": 3}  # who feeds whom in a period
-_TIMED_SLOTS = {"sensor": 0, "helm": 1}  # the roles that step at their deadline, not on an input
 
 
 def _role(service: str) -> str:
@@ -77,18 +76,27 @@ def _slot(service: str) -> int:
 
 
 def default_phase_s(service: str, period_s: float) -> float:
-    """Offset of a service within the real-time period: sensors 0, helm δ = min(0.5 ms, period/5)
-    (after the sensors rather than beside them on a small machine). A service fed within the period
-    (observer, controller, plants) has phase 0: it steps as its inputs arrive, and never before the
-    period starts."""
-    return _TIMED_SLOTS.get(_role(service), 0) * min(0.5e-3, period_s / 5.0)
+    """Offset of a service within the real-time period: sensors 0, helm min(3 ms, 0.3 period). The
+    helm steps after the supply ship's chain (measurement → thrust takes 1.5–2.5 ms at 100 Hz on a
+    2-CPU VM) rather than in the middle of it, where its spin and step held a CPU that the observer's
+    receive needed; only the main ship's plant waits for its command, well within :func:`input_wait_s`.
+    A service fed within the period (observer, controller, plants) has phase 0: it steps as its inputs
+    arrive, and never before the period starts."""
+    return min(3e-3, 0.3 * period_s) if _role(service) == "helm" else 0.0
 
 
-def arm_lead_s(period_s: float) -> float:
+def arm_lead_s(period_s: float, service: str = "observer") -> float:
     """How far ahead of its phase a service fed within the period wakes to wait for its inputs:
-    min(1 ms, period/10). Its wake-up then falls while the machine is idle, not in the burst of the
-    sensors' steps, and the step itself runs on the arrival of the last input."""
-    return min(1e-3, period_s / 10.0)
+    L = min(1 ms, period/10) for the observer, ¾ L for the controller, ½ L for the plants. The wake-up
+    falls while the machine is idle, not in the burst of the sensors' steps, and the step itself runs
+    on the arrival of the last input. The wake-up also warms the receive path (:meth:`ServiceLoop.warm`);
+    staggered by place in the chain, those warm-ups do not queue behind one another on a small machine,
+    and each falls nearer to its input."""
+    lead = min(1e-3, period_s / 10.0)
+    return lead * (1.0 - 0.25 * (max(1, _slot(service)) - 1))
+
+
+WARM_MIN_PERIOD_NS = 5_000_000  # see ServiceLoop.warm
 
 
 def input_wait_s(period_s: float) -> float:
@@ -163,6 +171,7 @@ class Stats:
     window_latency: list[float] = field(default_factory=list)
     steps: int = 0
     overruns: int = 0
+    warmups: int = 0
     overrun_at_ns: list[int] = field(default_factory=list)  # wall times (Unix ns), the first MAX_MARKS
     window_steps: int = 0
     window_start_ns: int = 0
@@ -199,6 +208,7 @@ class Stats:
         return {
             "input_wait_p50_ms": percentile(wait, 50), "input_wait_p99_ms": percentile(wait, 99),
             "steps": self.steps, "overruns": self.overruns, "overrun_at_ns": self.overrun_at_ns,
+            "warmups": self.warmups,
             "jitter_p50_ms": percentile(late, 50), "jitter_p99_ms": percentile(late, 99),
             "jitter_max_ms": late[-1] if late else 0.0,
             "latency_n": len(lat), "latency_p50_ms": percentile(lat, 50),
@@ -311,6 +321,7 @@ class ServiceLoop:
         self.error: BaseException | None = None
         self.inbox: dict[str, Any] = {}
         self.inbox_k: dict[str, int] = {}
+        self.last_sample: dict[str, Any] = {}  # real time: the last accepted sample per input, to warm on
         self.stats = Stats()
         self.health_seq = 0
         self.last_origin = 0
@@ -426,6 +437,7 @@ class ServiceLoop:
                 self.epoch_ns = r.epoch_ns
                 self.started.set()
             if suffix != TICK and r.msg is not None:
+                self.last_sample[suffix] = sample
                 self._apply(r, self.k)
                 k = self.k
                 if (self.awaiting and all(self.inbox_k.get(s, -1) >= k for s in self.awaiting)
@@ -438,6 +450,18 @@ class ServiceLoop:
                     except Exception as exc:  # handed to the loop, which re-raises it
                         self.error, self.stepped_k = exc, k
                 self.arrival.notify_all()
+
+    def warm(self) -> None:
+        """Run the receive path once more on the last sample of each input, for the caches only.
+
+        At 100 Hz every hop of the chain finds its code and data evicted by the other processes: a
+        decode that takes 3 µs hot takes 45 µs then. Done at the wake-up, in the idle lead before the
+        period, it is paid off the chain (:meth:`shared.bus.Reader.warm` counts and changes nothing).
+        Only at periods of :data:`WARM_MIN_PERIOD_NS` and longer."""
+        with self.lock:
+            for suffix, sample in self.last_sample.items():
+                self.reader.warm(suffix, sample)
+            self.stats.warmups += bool(self.last_sample)
 
     def _step_realtime(self, k: int) -> None:
         """Step tick ``k`` (lock held; main thread or network thread, whichever has the inputs first)."""
@@ -474,8 +498,12 @@ class ServiceLoop:
         wait_ns = round(wait_s * 1e9)
         # fed within the period: wake ahead of the phase and step on arrival; the spin is for the
         # services that step at their deadline (on the others it only takes a CPU from the chain)
-        lead_ns = round(arm_lead_s(period_ns / 1e9) * 1e9) if fresh and wait_ns else 0
+        lead_ns = round(arm_lead_s(period_ns / 1e9, self.service) * 1e9) if fresh and wait_ns else 0
         spin_ns = 0 if lead_ns else round(o.spin_s * 1e9)
+        # warm-ups at 200 Hz and below: at higher rates the hops come close enough together that the
+        # caches stay warm, and the CPU is what is short (at 500 Hz they tipped a slow host into falling
+        # behind for good)
+        warm = bool(lead_ns) and period_ns >= WARM_MIN_PERIOD_NS
         every = max(1, o.sensor_every)
         stats, stop, arrival, inbox_k = self.stats, self.stop, self.arrival, self.inbox_k
         stats.started_ns = stats.window_start_ns = time.monotonic_ns()
@@ -487,6 +515,8 @@ class ServiceLoop:
                 break
             while (woke := time.monotonic_ns()) < deadline:
                 pass  # the last ``spin_ns`` spent awake: a sleep's wake-up is late by its own latency
+            if warm:
+                self.warm()
             with arrival:
                 need = [s for s in fresh if k % every == 0 or not s.startswith("meas/")] if wait_ns else []
                 until = phase_at + wait_ns if need else phase_at

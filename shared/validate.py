@@ -246,6 +246,16 @@ class InputValidator:
         self.accepted += 1
         return None
 
+    def warm(self, suffix: str, msg: Any) -> None:
+        """The stateless checks of :meth:`__call__` (source, ranges) on a message, without counting or
+        remembering it: run ahead of the period to bring that code back into cache."""
+        kind = getattr(msg, "KIND", POSE_KIND)
+        if kind != POSE_KIND:
+            expected_source(suffix)
+            check = self._checks.get(kind)
+            if check is not None:
+                check(suffix, msg)
+
     def _jump(self, ref: tuple[tuple[float, float, float], ...], now: tuple[tuple[float, float, float], ...],
               dt: float, names: tuple[str, ...]) -> str:
         lin = self.gate_m + MAX_SPEED * dt

@@ -219,6 +219,36 @@ def test_validator_rejects_and_sees_the_put_tick(pair: tuple[Any, Any, str]) -> 
     assert seen == [("state/main", 3), ("state/main", 4)]
 
 
+def test_warming_on_a_received_sample_counts_and_changes_nothing(pair: tuple[Any, Any, str]) -> None:
+    """Reader.warm runs the receive path again on a sample for the caches only: the reader's counts and
+    the validator's state stay as they were, so the next message is judged exactly as without it."""
+    from shared.validate import InputValidator
+
+    a, b, run = pair
+    samples: list[Any] = []
+    inbox = Inbox()
+
+    def keep(suffix: str, sample: Any) -> None:
+        samples.append(sample)
+        inbox(suffix, sample)
+
+    validator = InputValidator(0.1)
+    inbox.reader = reader = Reader(b, run, ("state/main",), handler=keep, validator=validator)
+    w = Writer(a, run)
+    settle(w, "state/main")
+    w.publish("state/main", state(1), 0.1, 1)
+    assert inbox.wait(1)[0].msg == state(1)
+    before = (reader.received, reader.rejected, validator.accepted, dict(validator.counts),
+              dict(validator._last), dict(validator._pose))
+    for _ in range(3):
+        reader.warm("state/main", samples[0])
+    assert (reader.received, reader.rejected, validator.accepted, dict(validator.counts),
+            dict(validator._last), dict(validator._pose)) == before
+    w.publish("state/main", state(2), 0.2, 2)
+    assert inbox.wait(2)[1].msg == state(2)  # judged on state 1 only: neither a duplicate nor a jump
+    assert reader.decode("state/main", samples[1]).reason.endswith("seq 2 at 0.200 s again")  # decode does count
+
+
 def test_put_path_can_be_wrapped(pair: tuple[Any, Any, str]) -> None:
     a, b, run = pair
     inbox = Inbox()

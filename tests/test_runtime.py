@@ -56,6 +56,8 @@ def test_phases_put_the_chain_in_order() -> None:
     assert default_phase_s("sensor-main", period) == default_phase_s("sensor-supply", period) == 0.0
     assert 0.0 < default_phase_s("helm", period) < period / 2
     assert 0.0 < default_phase_s("helm", 0.002) < 0.002  # 500 Hz still fits
+    for p in (1.0, 0.1, 0.01, 0.002, 0.001):  # after the chain, in time for the main plant's wait
+        assert 0.0 < default_phase_s("helm", p) <= min(3e-3, 0.6 * input_wait_s(p)), p
     # the roles fed within the period step on arrival, never before the period starts ...
     for s in ("observer", "controller", "plant-main", "plant-supply"):
         assert default_phase_s(s, period) == 0.0
@@ -63,6 +65,10 @@ def test_phases_put_the_chain_in_order() -> None:
     for p in (0.1, 0.01, 0.002):
         assert 0.0 < arm_lead_s(p) <= 1e-3 and 0.0 < input_wait_s(p) <= 5e-3
         assert input_wait_s(p) + arm_lead_s(p) <= p
+        # staggered down the chain, so that their wake-ups (and warm-ups) do not queue on one another
+        leads = [arm_lead_s(p, s) for s in ("observer", "controller", "plant-main")]
+        assert leads == sorted(leads, reverse=True) and leads[0] > leads[1] > leads[2] > 0.0
+        assert arm_lead_s(p, "plant-supply") == leads[2] and arm_lead_s(p) == leads[0]
     assert producer_of("cmd/supply") == "controller" and producer_of("cmd/main") == "helm"
     assert same_period_inputs("observer", ("meas/main", "meas/supply")) == ("meas/main", "meas/supply")
     assert same_period_inputs("controller", ("est",)) == ("est",)
@@ -215,13 +221,12 @@ class Follower(Ticker):
 LATE_HZ, LATE_LAST, LATE_S, WAIT_S = 5.0, 5, 0.04, 0.08  # the input comes 40 ms after the phase
 
 
-def feed_late(node: Follower, stats: Path, skipped: int,
-              late_s: float = LATE_S) -> tuple[list[Any], int, dict[int, int], float]:
+def feed_late(node: Follower, stats: Path, skipped: int, late_s: float = LATE_S, hz: float = LATE_HZ,
+              last: int = LATE_LAST) -> tuple[list[Any], int, dict[int, int], float]:
     """Run ``node`` in real time on a loop thread and put its input ``late_s`` after its phase every tick
     but ``skipped``. Returns (what run_service returned or raised, loop thread id, put times, epoch)."""
     port = free_port()
     run = f"late{port}"
-    hz, last = LATE_HZ, LATE_LAST
     start = time.time() + 2.0
     opts = LoopOptions(clock="realtime", tick_hz=hz, last_tick=last, start_at=start, fresh_wait_s=WAIT_S,
                        stats_path=str(stats))
@@ -279,8 +284,8 @@ def test_a_service_fed_within_the_period_never_steps_before_its_phase(tmp_path: 
     """It wakes ahead of its phase to wait for its input; an input that is in before the phase (a
     sender's clock a little ahead) is stepped on at the phase, not at once on arrival."""
     period = 1 / LATE_HZ
-    early = 0.7 * arm_lead_s(period)  # after the wake-up, before the phase
     node = Follower()
+    early = 0.7 * arm_lead_s(period, node.service)  # after the wake-up, before the phase
     result, _, put_at, start = feed_late(node, tmp_path / "stats.json", skipped=-1, late_s=-early)
     phase = default_phase_s(node.service, period)
     assert result == [0]
@@ -288,6 +293,18 @@ def test_a_service_fed_within_the_period_never_steps_before_its_phase(tmp_path: 
     for k, wall, _thread, seq in node.seen:
         assert seq == k + 1 and wall >= put_at[k], k  # on this tick's measurement
         assert wall >= (start + k * period + phase) * 1e9 - 1e5, (k, (wall - put_at[k]) / 1e6)
+
+
+def test_the_receive_path_is_warmed_at_each_wake_up_only_at_low_rates(tmp_path: Path) -> None:
+    """Every wake-up after the first input warms the receive path at 5 Hz; at 250 Hz (a 4 ms period)
+    none does, since there the CPU is short and the caches stay warm."""
+    result, _, _, _ = feed_late(Follower(), tmp_path / "slow.json", skipped=-1)
+    stats = json.loads((tmp_path / "slow.json").read_text())
+    assert result == [0] and stats["steps"] == LATE_LAST + 1
+    assert stats["warmups"] == LATE_LAST  # all but tick 0's, before any sample had come
+    result, _, _, _ = feed_late(Follower(), tmp_path / "fast.json", skipped=-1, late_s=0.0, hz=250.0, last=50)
+    stats = json.loads((tmp_path / "fast.json").read_text())
+    assert result == [0] and stats["steps"] == 51 and stats["warmups"] == 0
 
 
 def test_a_step_that_fails_on_the_network_thread_ends_the_service(tmp_path: Path) -> None:

@@ -295,6 +295,11 @@ def test_realtime_supply_ship_converges_as_in_one_process(realtime_run: dict[str
     for s in STEPPED:
         assert services[s]["steps"] == 201 and services[s]["rejected"] == 0, (s, services[s])
         assert services[s]["spin_us"] == 150.0 and services[s]["rt_priority"] == 0, (s, services[s])
+    # the services fed within the period warm their receive path at every wake-up but the first ticks'
+    for s in ("observer", "controller", "plant-main", "plant-supply"):
+        assert services[s]["steps"] - 3 <= services[s]["warmups"] <= services[s]["steps"], (s, services[s])
+    for s in ("sensor-main", "sensor-supply", "helm"):  # step at their deadline: nothing to warm ahead of
+        assert services[s]["warmups"] == 0, (s, services[s])
 
 
 @pytest.mark.timeout(200)

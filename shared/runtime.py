@@ -67,6 +67,13 @@ _WAKE = ("", None)  # queue sentinel: re-check the stop flag
 _ORDER = {"sensor": 0, "helm": 1, "observer": 1, "controller": 2, "plant": 3}  # who feeds whom in a period
 
 
+# From this period up (200 Hz and slower) the chain leaves room in the period: the helm steps after it,
+# the wake-ups are staggered and warm the receive path. At shorter periods the hops come close enough
+# together that the caches stay warm, the CPU is what is short, and the timing is as it was before:
+# at 500 Hz the warm-ups tipped a slow host into falling behind for good.
+ROOMY_PERIOD_S = 5e-3
+
+
 def _role(service: str) -> str:
     return service.split("-", 1)[0]
 
@@ -76,27 +83,30 @@ def _slot(service: str) -> int:
 
 
 def default_phase_s(service: str, period_s: float) -> float:
-    """Offset of a service within the real-time period: sensors 0, helm min(3 ms, 0.3 period). The
-    helm steps after the supply ship's chain (measurement → thrust takes 1.5–2.5 ms at 100 Hz on a
-    2-CPU VM) rather than in the middle of it, where its spin and step held a CPU that the observer's
-    receive needed; only the main ship's plant waits for its command, well within :func:`input_wait_s`.
-    A service fed within the period (observer, controller, plants) has phase 0: it steps as its inputs
+    """Offset of a service within the real-time period: sensors 0; the helm min(3 ms, 0.3 period) at
+    periods of :data:`ROOMY_PERIOD_S` and longer, else min(0.5 ms, period/5). With room, the helm steps
+    after the supply ship's chain (measurement → thrust takes 1.5–2.5 ms at 100 Hz on a 2-CPU VM)
+    rather than in the middle of it, where its spin and step held a CPU that the observer's receive
+    needed; only the main ship's plant waits for its command, well within :func:`input_wait_s`. A
+    service fed within the period (observer, controller, plants) has phase 0: it steps as its inputs
     arrive, and never before the period starts."""
-    return min(3e-3, 0.3 * period_s) if _role(service) == "helm" else 0.0
+    if _role(service) != "helm":
+        return 0.0
+    return min(3e-3, 0.3 * period_s) if period_s >= ROOMY_PERIOD_S else min(0.5e-3, period_s / 5.0)
 
 
 def arm_lead_s(period_s: float, service: str = "observer") -> float:
     """How far ahead of its phase a service fed within the period wakes to wait for its inputs:
-    L = min(1 ms, period/10) for the observer, ¾ L for the controller, ½ L for the plants. The wake-up
-    falls while the machine is idle, not in the burst of the sensors' steps, and the step itself runs
-    on the arrival of the last input. The wake-up also warms the receive path (:meth:`ServiceLoop.warm`);
-    staggered by place in the chain, those warm-ups do not queue behind one another on a small machine,
-    and each falls nearer to its input."""
+    L = min(1 ms, period/10); at periods of :data:`ROOMY_PERIOD_S` and longer L for the observer, ¾ L
+    for the controller, ½ L for the plants. The wake-up falls while the machine is idle, not in the
+    burst of the sensors' steps, and the step itself runs on the arrival of the last input. There the
+    wake-up also warms the receive path (:meth:`ServiceLoop.warm`); staggered by place in the chain,
+    those warm-ups do not queue behind one another on a small machine, and each falls nearer to its
+    input."""
     lead = min(1e-3, period_s / 10.0)
+    if period_s < ROOMY_PERIOD_S:
+        return lead
     return lead * (1.0 - 0.25 * (max(1, _slot(service)) - 1))
-
-
-WARM_MIN_PERIOD_NS = 5_000_000  # see ServiceLoop.warm
 
 
 def input_wait_s(period_s: float) -> float:
@@ -457,7 +467,7 @@ class ServiceLoop:
         At 100 Hz every hop of the chain finds its code and data evicted by the other processes: a
         decode that takes 3 µs hot takes 45 µs then. Done at the wake-up, in the idle lead before the
         period, it is paid off the chain (:meth:`shared.bus.Reader.warm` counts and changes nothing).
-        Only at periods of :data:`WARM_MIN_PERIOD_NS` and longer."""
+        Only at periods of :data:`ROOMY_PERIOD_S` and longer."""
         with self.lock:
             for suffix, sample in self.last_sample.items():
                 self.reader.warm(suffix, sample)
@@ -500,10 +510,7 @@ class ServiceLoop:
         # services that step at their deadline (on the others it only takes a CPU from the chain)
         lead_ns = round(arm_lead_s(period_ns / 1e9, self.service) * 1e9) if fresh and wait_ns else 0
         spin_ns = 0 if lead_ns else round(o.spin_s * 1e9)
-        # warm-ups at 200 Hz and below: at higher rates the hops come close enough together that the
-        # caches stay warm, and the CPU is what is short (at 500 Hz they tipped a slow host into falling
-        # behind for good)
-        warm = bool(lead_ns) and period_ns >= WARM_MIN_PERIOD_NS
+        warm = bool(lead_ns) and period_ns >= round(ROOMY_PERIOD_S * 1e9)
         every = max(1, o.sensor_every)
         stats, stop, arrival, inbox_k = self.stats, self.stop, self.arrival, self.inbox_k
         stats.started_ns = stats.window_start_ns = time.monotonic_ns()

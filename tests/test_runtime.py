@@ -15,6 +15,7 @@ import pytest
 from shared.bus import BusOptions, Reader, Writer, open_session
 from shared.contract import Measurement
 from shared.runtime import (
+    ROOMY_PERIOD_S,
     LoopOptions,
     StopFlag,
     arm_lead_s,
@@ -56,8 +57,10 @@ def test_phases_put_the_chain_in_order() -> None:
     assert default_phase_s("sensor-main", period) == default_phase_s("sensor-supply", period) == 0.0
     assert 0.0 < default_phase_s("helm", period) < period / 2
     assert 0.0 < default_phase_s("helm", 0.002) < 0.002  # 500 Hz still fits
-    for p in (1.0, 0.1, 0.01, 0.002, 0.001):  # after the chain, in time for the main plant's wait
+    for p in (1.0, 0.1, 0.01, 0.005, 0.002, 0.001):  # in time for the main plant's wait
         assert 0.0 < default_phase_s("helm", p) <= min(3e-3, 0.6 * input_wait_s(p)), p
+    assert default_phase_s("helm", 0.01) == 3e-3  # with room: after the supply ship's chain
+    assert default_phase_s("helm", 0.002) == 0.4e-3  # without: right after the sensors, as before
     # the roles fed within the period step on arrival, never before the period starts ...
     for s in ("observer", "controller", "plant-main", "plant-supply"):
         assert default_phase_s(s, period) == 0.0
@@ -65,10 +68,14 @@ def test_phases_put_the_chain_in_order() -> None:
     for p in (0.1, 0.01, 0.002):
         assert 0.0 < arm_lead_s(p) <= 1e-3 and 0.0 < input_wait_s(p) <= 5e-3
         assert input_wait_s(p) + arm_lead_s(p) <= p
-        # staggered down the chain, so that their wake-ups (and warm-ups) do not queue on one another
+        # with room in the period, staggered down the chain so that their wake-ups (and warm-ups) do
+        # not queue on one another; at 500 Hz all at once, as before
         leads = [arm_lead_s(p, s) for s in ("observer", "controller", "plant-main")]
-        assert leads == sorted(leads, reverse=True) and leads[0] > leads[1] > leads[2] > 0.0
-        assert arm_lead_s(p, "plant-supply") == leads[2] and arm_lead_s(p) == leads[0]
+        assert arm_lead_s(p, "plant-supply") == leads[2] and arm_lead_s(p) == leads[0] > 0.0
+        if p >= ROOMY_PERIOD_S:
+            assert leads[0] > leads[1] > leads[2] > 0.0
+        else:
+            assert leads[0] == leads[1] == leads[2]
     assert producer_of("cmd/supply") == "controller" and producer_of("cmd/main") == "helm"
     assert same_period_inputs("observer", ("meas/main", "meas/supply")) == ("meas/main", "meas/supply")
     assert same_period_inputs("controller", ("est",)) == ("est",)

@@ -413,6 +413,17 @@ class Received:
     reason: str = ""
 
 
+def _header(sample: Any) -> tuple[int, int, int]:
+    """``(seq, k, epoch_ns)`` from a sample's bus header; ``(-1, -1, 0)`` without a well-formed one."""
+    att = sample.attachment
+    if att is not None:
+        raw = att.to_bytes()
+        if len(raw) == HEADER.size:
+            seq, k, epoch = HEADER.unpack(raw)
+            return seq, k, epoch
+    return -1, -1, 0
+
+
 Validator = Callable[[str, Any, int], str | None]  # (suffix, decoded msg, put tick) -> reason, or None
 
 
@@ -467,20 +478,11 @@ class Reader:
         """Decode a queued sample; never raises for bad payloads (they come back with ``msg=None``)."""
         now = time.time_ns()
         self.received += 1
-        seq, k, epoch = -1, -1, 0
-        att = sample.attachment
-        if att is not None:
-            raw = att.to_bytes()
-            if len(raw) == HEADER.size:
-                seq, k, epoch = HEADER.unpack(raw)
-        kind = self._kinds.get(suffix) or kind_for_suffix(suffix)
-        payload = sample.payload.to_bytes()
+        seq, k, epoch = _header(sample)
         try:
-            msg = decode(kind, payload)
+            msg = self._payload(suffix, sample)
         except ContractError as exc:
             return self._reject(suffix, seq, k, epoch, now, str(exc))
-        if kind != POSE_KIND and not finite(msg):
-            return self._reject(suffix, seq, k, epoch, now, f"{suffix}: non-finite value in {kind}")
         if self.validator is not None:
             why = self.validator(suffix, msg, k)
             if why:
@@ -490,16 +492,19 @@ class Reader:
     def warm(self, suffix: str, sample: Any) -> None:
         """The path of :meth:`decode` on a sample it accepted before, for its effect on the caches only:
         nothing is counted and the validator's state is untouched (see ``ServiceLoop.warm``)."""
-        att = sample.attachment
-        if att is not None and len(raw := att.to_bytes()) == HEADER.size:
-            HEADER.unpack(raw)
-        kind = self._kinds.get(suffix) or kind_for_suffix(suffix)
-        msg = decode(kind, sample.payload.to_bytes())
-        if kind != POSE_KIND:
-            finite(msg)
+        _header(sample)
+        msg = self._payload(suffix, sample)
         warm = getattr(self.validator, "warm", None)
         if warm is not None:
             warm(suffix, msg)
+
+    def _payload(self, suffix: str, sample: Any) -> Any:
+        """The decoded, finite message of a sample; :class:`ContractError` names what is wrong."""
+        kind = self._kinds.get(suffix) or kind_for_suffix(suffix)
+        msg = decode(kind, sample.payload.to_bytes())
+        if kind != POSE_KIND and not finite(msg):
+            raise ContractError(f"{suffix}: non-finite value in {kind}")
+        return msg
 
     def _reject(self, suffix: str, seq: int, k: int, epoch: int, now: int, reason: str) -> Received:
         self.rejected += 1

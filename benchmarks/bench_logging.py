@@ -38,6 +38,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
+STEP_TIMEOUT_S = 600  # no single step of this benchmark may hang the whole bench
 
 
 def _free_port() -> int:
@@ -119,11 +120,11 @@ def bench_logger(n: int, tmp: Path) -> dict[str, Any]:
             raise RuntimeError(f"logger did not start: {line!r}")
         pub = subprocess.Popen([PY, "-c", _PUBLISHER.format(root=str(ROOT)), str(n), run_id, str(port)],
                                cwd=ROOT, stdout=subprocess.PIPE, text=True)
-        pub_rate = float(pub.communicate(timeout=600)[0].strip() or 0)
+        pub_rate = float(pub.communicate(timeout=STEP_TIMEOUT_S)[0].strip() or 0)
         # the logger may still be draining its queue: wait until the count stops growing
         time.sleep(1.0)
         logger.send_signal(signal.SIGTERM)
-        logger.wait(timeout=600)
+        logger.wait(timeout=STEP_TIMEOUT_S)
     finally:
         for p in (pub, logger):
             if p is not None and p.poll() is None:
@@ -187,7 +188,7 @@ def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
     for name, extra in (("info", []), ("info_verify", ["--verify"])):
         t0 = time.perf_counter()
         subprocess.run([PY, "-m", "services.cli", "info", str(path), "--json", *extra], cwd=ROOT, check=True,
-                       stdout=subprocess.DEVNULL)
+                       stdout=subprocess.DEVNULL, timeout=STEP_TIMEOUT_S)
         dt = time.perf_counter() - t0
         res[name] = {"wall_s": round(dt, 3), "speed_x": round(span / dt)}
     port = _free_port()
@@ -200,9 +201,10 @@ def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
         t0 = time.perf_counter()
         rp = subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", "0", "--json", "--no-progress",
                              "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"],
-                            cwd=ROOT, check=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                            cwd=ROOT, check=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            timeout=STEP_TIMEOUT_S)
         dt = time.perf_counter() - t0
-        got = int(counter.communicate(timeout=600)[0].strip() or 0)
+        got = int(counter.communicate(timeout=STEP_TIMEOUT_S)[0].strip() or 0)
     finally:
         if counter.poll() is None:
             counter.kill()
@@ -214,7 +216,8 @@ def bench_read(hours: float, tmp: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     rp = subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", "0", "--json", "--no-progress",
                          "--wait", "0", "--run-id", run_id + "-alone", "--listen", f"tcp/127.0.0.1:{_free_port()}"],
-                        cwd=ROOT, check=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                        cwd=ROOT, check=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            timeout=STEP_TIMEOUT_S)
     dt = time.perf_counter() - t0
     res["replay_rate0_no_subscriber"] = {"wall_s": round(dt, 3), "speed_x": round(span / dt),
                                          "publish_loop_s": round(json.loads(rp.stdout)["wall_s"], 3)}
@@ -283,7 +286,8 @@ def bench_replay_timing(tmp: Path, seconds: float) -> dict[str, Any]:
                 sub = s.declare_subscriber(f"shipsync/{run_id}/**", zenoh.handlers.Callback(on, indirect=False))
                 subprocess.run([PY, "-m", "services.cli", "replay", str(path), "--rate", str(rate), "--no-progress",
                                 "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", *extra], cwd=ROOT,
-                               check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               timeout=STEP_TIMEOUT_S)
                 time.sleep(0.3)
                 sub.undeclare()
         finally:

@@ -49,7 +49,7 @@ from shared.bus import (
     open_session,
 )
 from shared.cliargs import nonneg
-from shared.contract import Estimate, ShipState
+from shared.contract import Estimate, ShipState, prepare
 from shared.errors import UserError
 from shared.runtime import CLOCKS, ENV_PARENT, StopFlag, stop_on_signals
 
@@ -445,6 +445,7 @@ def run(args: argparse.Namespace) -> int:
                 raise KeyboardInterrupt
             alive_s = time.monotonic() - launcher.t0
             launcher.say(f"all {len(launcher.children)} services alive after {alive_s:.2f} s")
+            prepare(("ShipState", "Estimate"))  # while the run settles, not on the first state
             run_start = time.monotonic()
             if args.clock == "realtime":
                 # the launcher stands in for the clock here, so it signs as the clock; on a thread, so

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from functools import cache, lru_cache
@@ -611,6 +611,21 @@ def _decode_protobuf(kind: str, payload: bytes) -> Any:
     if kind == POSE_KIND:
         return p
     return _decoder(kind)(p)
+
+
+def prepare(kinds: Iterable[str]) -> None:
+    """Build the cached encoder and decoders of each kind now, and with the first of them the protobuf
+    runtime's import and descriptor pool (about 35 ms of CPU, against microseconds per message after):
+    a service calls it while the run settles, so that its first tick does not pay for it.
+    Raises :class:`ContractError` for a kind that is not in the contract."""
+    for kind in kinds:
+        if kind != POSE_KIND and kind not in MESSAGES:
+            raise ContractError(f"message kind {kind!r} is not part of the bus contract")
+        proto_class(kind)
+        encoder_for(kind)
+        if kind != POSE_KIND:
+            _decoder(kind)
+            _fast_decoder(kind)
 
 
 def decode(kind: str, payload: bytes) -> Any:

@@ -55,7 +55,7 @@ from shared.bus import (
     session_scope,
 )
 from shared.cliargs import nonneg
-from shared.contract import ACK, HEALTH, SHIPS, TICK, Ack, Health, ShipState, Tick
+from shared.contract import ACK, HEALTH, SHIPS, TICK, Ack, Health, ShipState, Tick, kind_for_suffix, prepare
 from shared.errors import UserError
 
 if TYPE_CHECKING:
@@ -350,7 +350,9 @@ class ServiceLoop:
         self.arrived: set[tuple[str, int, int]] = set()
         self.waiting: tuple[int, float, list[str]] | None = None  # tick, since (monotonic), missing
         self.seen_tick = False
-        self.all_alive_at: float | None = None  # lockstep: when this service first saw tick 0's tokens
+        # lockstep: when this service saw each token appear (monotonic), and the end of tick 0's settling
+        self.alive_since: dict[str, float] = {}
+        self.settle_until: float | None = None
         self.rejoin_k = -1  # the tick a restarted service joined at
         self.alive: AliveWatcher | None = None
         self.reader: Reader
@@ -366,6 +368,12 @@ class ServiceLoop:
             self.wrap_writer(self.writer)
         if self.lockstep:
             self.alive = AliveWatcher(session, self.bus.run_id, on_change=self._on_alive)
+
+    def prepare(self) -> None:
+        """Build the codecs of every message this service reads and puts (:func:`shared.contract.prepare`):
+        called once it is alive, in the settling before tick 0, where the CPU is idle."""
+        suffixes = (*self.inputs, *self.node.outputs, TICK, ACK, HEALTH)
+        prepare({kind_for_suffix(x) for x in suffixes})
 
     def detach(self) -> None:
         """Undeclare everything; a step in flight on the network thread finishes first."""
@@ -575,8 +583,12 @@ class ServiceLoop:
                 self.error = exc
                 self.done.set()
 
-    def _on_alive(self, _service: str, _up: bool) -> None:
+    def _on_alive(self, service: str, up: bool) -> None:
         with self.lock:
+            if up:
+                self.alive_since[service] = time.monotonic()
+            else:
+                self.alive_since.pop(service, None)
             if self.done.is_set() or not self.ticks:
                 return
             try:
@@ -639,19 +651,30 @@ class ServiceLoop:
                 out.append(f"{e.key}#{e.seq}")
         if tokens and not out:
             # zenoh routes data to a new subscriber a little after it reports the match: give the
-            # subscriptions behind the tokens time to settle, counted from when this service saw them
+            # subscriptions behind the tokens time to settle, counted from when this service saw the last
+            # of them appear. The clock settled for as long before it put tick 0, so this wait is
+            # usually over already (it used to start at tick 0's arrival: a second settling in a row)
             now = time.monotonic()
-            if self.all_alive_at is None:
-                self.all_alive_at = now
-            if now - self.all_alive_at < self.opts.settle_s:
+            seen = max(self.alive_since.get(e.key[6:], now) for e in tick.expect if e.key.startswith("alive/"))
+            until = seen + self.opts.settle_s
+            self.settle_until = until if now < until else None
+            if now < until:
                 out.append("settling")
         return out
+
+    def _poll_s(self) -> float:
+        """How long the lockstep main thread sleeps between checks: to the end of tick 0's settling
+        (nothing wakes it then; it is reset once over), otherwise a fifth of a second."""
+        until = self.settle_until
+        if until is None:
+            return 0.2
+        return min(0.2, max(0.0, until - time.monotonic()) + 0.001)
 
     def run_lockstep(self) -> int:
         self.stats.started_ns = self.stats.window_start_ns = time.monotonic_ns()
         with self.lock:
             self._advance()  # a tick may have arrived before the main thread got here
-        while not self.done.wait(0.05 if self.all_alive_at is None else 0.2):
+        while not self.done.wait(self._poll_s()):
             if self.stop:
                 break
             with self.lock:
@@ -690,6 +713,7 @@ def run_service(node: Node, bus: BusOptions, opts: LoopOptions, *, stop: StopFla
         loop.attach(session)
         gc.freeze()  # everything built so far is permanent: keeps collections short in the loop
         token = declare_alive(session, bus.run_id, node.service)
+        loop.prepare()
         try:
             with stop_on_signals(stop):
                 code = loop.run_lockstep() if loop.lockstep else loop.run_realtime()

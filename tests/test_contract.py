@@ -265,3 +265,31 @@ def test_finite_finds_any_non_finite_float(kind: str, data: st.DataObject) -> No
         v[i] = bad
         setattr(msg, name, tuple(v))
     assert not finite(msg)
+
+
+def test_prepare_builds_the_codecs_before_the_first_message() -> None:
+    """In a fresh interpreter, importing the contract leaves the protobuf runtime unloaded; ``prepare``
+    loads it and builds every codec of the kinds it is given, and nothing of the kinds it is not."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import shared.contract as c\n"
+        "assert 'google.protobuf' not in sys.modules, 'imported eagerly'\n"
+        "c.prepare(['ShipState', 'Tick', c.POSE_KIND])\n"
+        "assert 'google.protobuf' in sys.modules\n"
+        "print(c._encoder.cache_info().currsize, c._decoder.cache_info().currsize,\n"
+        "      c._fast_decoder.cache_info().currsize, c.proto_class.cache_info().currsize)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    # encoders and decoders of ShipState and Tick (the pose has its own hand-written encoder), the
+    # classes of all three
+    assert out.stdout.split() == ["2", "2", "2", "3"]
+
+
+def test_prepare_rejects_a_kind_outside_the_contract() -> None:
+    from shared.contract import prepare
+
+    with pytest.raises(ContractError, match="'Bogus' is not part of the bus contract"):
+        prepare(["ShipState", "Bogus"])

@@ -322,3 +322,35 @@ def test_a_step_that_fails_on_the_network_thread_ends_the_service(tmp_path: Path
     assert len(result) == 1 and isinstance(result[0], RuntimeError) and str(result[0]) == "step 2 failed"
     assert [s[0] for s in node.seen] == [0, 1, 2]  # tick 2 was not stepped again, nor anything after
     assert node.seen[2][2] != loop_id
+
+
+def test_tick_0_settles_from_when_the_tokens_appeared_not_from_its_own_arrival() -> None:
+    """Tick 0 waits ``settle_s`` after this service saw the last expected token appear; a tick 0 that
+    comes later than that (the clock settles for as long before putting it) is stepped at once."""
+    from types import SimpleNamespace
+
+    from shared.contract import KeySeq, Tick
+    from shared.runtime import ServiceLoop
+
+    settle = 0.5
+    loop = ServiceLoop(Ticker(), BusOptions(run_id="settle"), LoopOptions(clock="lockstep", settle_s=settle),
+                       StopFlag(), lambda _l: None)
+    loop.alive = SimpleNamespace(alive={"helm", "clock"})  # type: ignore[assignment]
+    tick0 = Tick(0.0, "clock", 1, 0, [KeySeq("alive/helm", 0), KeySeq("alive/clock", 0)])
+    assert loop._poll_s() == 0.2
+    loop._on_alive("clock", True)
+    loop._on_alive("helm", True)  # the last one: the settling counts from here
+    assert loop._missing(tick0) == ["settling"]
+    assert loop.settle_until is not None and loop.settle_until - time.monotonic() <= settle
+    assert 0.0 < loop._poll_s() <= min(0.2, settle) + 0.001  # woken for the end of it, nothing else would
+    # the tokens were seen longer ago than settle_s: tick 0 goes at once, and the main thread's polling
+    # is back to its slow pace
+    loop.alive_since = {s: t - settle - 0.01 for s, t in loop.alive_since.items()}
+    assert loop._missing(tick0) == []
+    assert loop.settle_until is None and loop._poll_s() == 0.2
+    # a token that vanished and came back restarts the count; one still missing is named
+    loop._on_alive("helm", False)
+    loop._on_alive("helm", True)
+    assert loop._missing(tick0) == ["settling"]
+    loop.alive.alive.discard("clock")
+    assert loop._missing(tick0) == ["alive/clock"]

@@ -351,6 +351,7 @@ class ServiceLoop:
         self.waiting: tuple[int, float, list[str]] | None = None  # tick, since (monotonic), missing
         self.seen_tick = False
         # lockstep: when this service saw each token appear (monotonic), and the end of tick 0's settling
+        # (a timer steps tick 0 then)
         self.alive_since: dict[str, float] = {}
         self.settle_until: float | None = None
         self.rejoin_k = -1  # the tick a restarted service joined at
@@ -589,6 +590,11 @@ class ServiceLoop:
                 self.alive_since[service] = time.monotonic()
             else:
                 self.alive_since.pop(service, None)
+            self._advance_off_sample()
+
+    def _advance_off_sample(self) -> None:
+        """Step what is ready when no sample came in (a token appeared, a settle ended)."""
+        with self.lock:
             if self.done.is_set() or not self.ticks:
                 return
             try:
@@ -657,24 +663,22 @@ class ServiceLoop:
             now = time.monotonic()
             seen = max(self.alive_since.get(e.key[6:], now) for e in tick.expect if e.key.startswith("alive/"))
             until = seen + self.opts.settle_s
-            self.settle_until = until if now < until else None
             if now < until:
                 out.append("settling")
+                if until != self.settle_until:
+                    # nothing else wakes up at its end: the main thread sleeps a fifth of a second
+                    # between checks, which put up to 0.2 s on tick 0 (3 launches in 4)
+                    timer = threading.Timer(until - now + 0.001, self._advance_off_sample)
+                    timer.daemon = True
+                    timer.start()
+            self.settle_until = until if now < until else None
         return out
-
-    def _poll_s(self) -> float:
-        """How long the lockstep main thread sleeps between checks: to the end of tick 0's settling
-        (nothing wakes it then; it is reset once over), otherwise a fifth of a second."""
-        until = self.settle_until
-        if until is None:
-            return 0.2
-        return min(0.2, max(0.0, until - time.monotonic()) + 0.001)
 
     def run_lockstep(self) -> int:
         self.stats.started_ns = self.stats.window_start_ns = time.monotonic_ns()
         with self.lock:
             self._advance()  # a tick may have arrived before the main thread got here
-        while not self.done.wait(self._poll_s()):
+        while not self.done.wait(0.2):
             if self.stop:
                 break
             with self.lock:

@@ -325,8 +325,9 @@ def test_a_step_that_fails_on_the_network_thread_ends_the_service(tmp_path: Path
 
 
 def test_tick_0_settles_from_when_the_tokens_appeared_not_from_its_own_arrival() -> None:
-    """Tick 0 waits ``settle_s`` after this service saw the last expected token appear; a tick 0 that
-    comes later than that (the clock settles for as long before putting it) is stepped at once."""
+    """Tick 0 waits ``settle_s`` after this service saw the last expected token appear, and is stepped
+    when that ends (a timer, not the main thread's 0.2 s poll); a tick 0 that comes later than that
+    (the clock settles for as long before putting it) is stepped at once."""
     from types import SimpleNamespace
 
     from shared.contract import KeySeq, Tick
@@ -337,20 +338,25 @@ def test_tick_0_settles_from_when_the_tokens_appeared_not_from_its_own_arrival()
                        StopFlag(), lambda _l: None)
     loop.alive = SimpleNamespace(alive={"helm", "clock"})  # type: ignore[assignment]
     tick0 = Tick(0.0, "clock", 1, 0, [KeySeq("alive/helm", 0), KeySeq("alive/clock", 0)])
-    assert loop._poll_s() == 0.2
+    advanced: list[float] = []
+    loop._advance = lambda: advanced.append(time.monotonic())  # type: ignore[method-assign]
     loop._on_alive("clock", True)
     loop._on_alive("helm", True)  # the last one: the settling counts from here
+    assert not advanced  # no tick yet: nothing to step
+    loop.ticks[0] = tick0
     assert loop._missing(tick0) == ["settling"]
-    assert loop.settle_until is not None and loop.settle_until - time.monotonic() <= settle
-    assert 0.0 < loop._poll_s() <= min(0.2, settle) + 0.001  # woken for the end of it, nothing else would
-    # the tokens were seen longer ago than settle_s: tick 0 goes at once, and the main thread's polling
-    # is back to its slow pace
-    loop.alive_since = {s: t - settle - 0.01 for s, t in loop.alive_since.items()}
-    assert loop._missing(tick0) == []
-    assert loop.settle_until is None and loop._poll_s() == 0.2
-    # a token that vanished and came back restarts the count; one still missing is named
+    until = loop.settle_until
+    assert until is not None and until - time.monotonic() <= settle
+    deadline = time.monotonic() + settle + 2.0
+    while not advanced and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert advanced and advanced[0] >= until  # stepped by the timer, once the settle was over
+    assert loop._missing(tick0) == [] and loop.settle_until is None
+    # tokens seen longer ago than settle_s: tick 0 goes at once
     loop._on_alive("helm", False)
-    loop._on_alive("helm", True)
+    loop._on_alive("helm", True)  # a token that vanished and came back restarts the count ...
     assert loop._missing(tick0) == ["settling"]
+    loop.alive_since = {s: t - settle - 0.01 for s, t in loop.alive_since.items()}
+    assert loop._missing(tick0) == []  # ... which is over once settle_s has passed since
     loop.alive.alive.discard("clock")
-    assert loop._missing(tick0) == ["alive/clock"]
+    assert loop._missing(tick0) == ["alive/clock"]  # one still missing is named

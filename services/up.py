@@ -445,7 +445,7 @@ def run(args: argparse.Namespace) -> int:
                 raise KeyboardInterrupt
             alive_s = time.monotonic() - launcher.t0
             launcher.say(f"all {len(launcher.children)} services alive after {alive_s:.2f} s")
-            prepare(("ShipState", "Estimate"))  # while the run settles, not on the first state
+            prepare(reader.kinds)  # while the run settles, not on the first state
             run_start = time.monotonic()
             if args.clock == "realtime":
                 # the launcher stands in for the clock here, so it signs as the clock; on a thread, so

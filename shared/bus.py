@@ -474,6 +474,11 @@ class Reader:
         self._subs[suffix] = self.session.declare_subscriber(
             key(self.run_id, suffix), zenoh.handlers.Callback(on_sample, indirect=False))
 
+    @property
+    def kinds(self) -> set[str]:
+        """The message kinds of its subscriptions (for :func:`shared.contract.prepare`)."""
+        return set(self._kinds.values())
+
     def decode(self, suffix: str, sample: Any) -> Received:
         """Decode a queued sample; never raises for bad payloads (they come back with ``msg=None``)."""
         now = time.time_ns()

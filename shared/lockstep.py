@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from shared.bus import AliveWatcher, BusOptions, Reader, Writer, declare_alive, session_scope
-from shared.contract import ACK, HEALTH, STEPPED, TICK, Health, KeySeq, Tick, prepare
+from shared.contract import ACK, HEALTH, STEPPED, TICK, Health, KeySeq, Tick, kind_for_suffix, prepare
 from shared.runtime import LockstepError, StopFlag, percentile, stop_on_signals
 
 
@@ -222,7 +222,7 @@ class Clock:
                     # tens of ms after a subscriber appears can vanish, so let the routes settle first,
                     # and build the codecs meanwhile (the first tick would pay for them otherwise)
                     settled_at = time.monotonic() + o.settle_s
-                    prepare(("Tick", "Ack", "Health"))
+                    prepare(kind_for_suffix(s) for s in (TICK, ACK, HEALTH))
                     if self.stop or self.stop.wait(max(0.0, settled_at - time.monotonic())):
                         return 0
                     return self._ticks(alive, everyone)

@@ -590,7 +590,7 @@ class ServiceLoop:
                 self.alive_since[service] = time.monotonic()
             else:
                 self.alive_since.pop(service, None)
-            self._advance_off_sample()
+        self._advance_off_sample()
 
     def _advance_off_sample(self) -> None:
         """Step what is ready when no sample came in (a token appeared, a settle ended)."""

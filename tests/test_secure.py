@@ -35,14 +35,6 @@ CMD = contract.CMD.format(ship="supply")
 FORGER = "forger"
 
 
-def _free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def _wait_until(pred: Callable[[], bool], timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -182,9 +174,9 @@ def forge(endpoint: str, run_id: str, seconds: float, out: Path) -> int:
     return 0
 
 
-def _forged_run(tmp: Path, *extra: str, duration: float = 120.0) -> dict[str, Any]:
+def _forged_run(tmp: Path, port: int, *extra: str, duration: float = 120.0) -> dict[str, Any]:
     """``shipsync up`` in lockstep on a known endpoint with the forger knocking on it from the start."""
-    endpoint = _free_endpoint()
+    endpoint = f"tcp/127.0.0.1:{port}"
     run_id = f"forge{os.getpid()}{len(extra)}"
     out = tmp / ("insecure" if extra else "secured")
     report = tmp / f"{out.name}-forger.json"
@@ -218,11 +210,12 @@ def _forged_run(tmp: Path, *extra: str, duration: float = 120.0) -> dict[str, An
 
 @pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_a_forger_cannot_command_a_secured_run_but_does_an_insecure_one(tmp_path: Path) -> None:
+def test_a_forger_cannot_command_a_secured_run_but_does_an_insecure_one(tmp_path: Path,
+                                                                       free_port: Callable[[], int]) -> None:
     from shipsync.config.scenario import load_scenario
     from shipsync.services.sim import simulate
 
-    secured = _forged_run(tmp_path)
+    secured = _forged_run(tmp_path, free_port())
     assert secured["code"] == 0, secured["err"][-3000:]
     assert "per-service login and access control" in secured["err"]
     want = simulate(load_scenario(PAPER).with_overrides(duration_s=120.0), None, mcap=False)[0]
@@ -233,7 +226,7 @@ def test_a_forger_cannot_command_a_secured_run_but_does_an_insecure_one(tmp_path
     # states (the interaction model's input, one a tick), nothing else
     assert secured["plant_received"] - secured["controller"] == 1202 + 1201, secured
 
-    insecure = _forged_run(tmp_path, "--insecure")
+    insecure = _forged_run(tmp_path, free_port(), "--insecure")
     # open, the forged commands reach the plant; it rejects them (wrong source) and the run says so: exit 3
     assert insecure["code"] == 3, insecure["err"][-3000:]
     assert "rejected" in insecure["err"] and "from 'forger'" in insecure["err"]

@@ -27,8 +27,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from shipsync.config.cliargs import foxglove_rate
 from shipsync.errors import UserError
-from shipsync.log import mcaplog
+from shipsync.log import foxglove, mcaplog
 from shipsync.runtime.bus import (
     HEADER,
     TEARDOWN_S,
@@ -60,16 +61,21 @@ class StopFlag:
 
 def main(opts: BusOptions, out_dir: Path, *, scenario: Path | None = None, flush_ms: float = 50.0,
          health_hz: float = 1.0, stop: StopFlag | None = None,
-         on_ready: Callable[[Path], None] | None = None, segment: int = 0) -> int:
+         on_ready: Callable[[Path], None] | None = None, segment: int = 0,
+         foxglove_hz: float = foxglove.TF_HZ) -> int:
     """Record the run ``opts.run_id`` into ``out_dir/run.mcap`` until ``stop`` is set; ``segment`` n > 0 (a
-    restarted logger): into ``out_dir/run-n.mcap``, finishing segment n − 1 (killed) in place meanwhile."""
+    restarted logger): into ``out_dir/run-n.mcap``, finishing segment n − 1 (killed) in place meanwhile.
+    ``foxglove_hz``: the rate of the Foxglove display channels (0: none), hulls from the scenario's vessels
+    (without a scenario, the paper vessel's)."""
     stopper = stop or StopFlag()
     text, name, seed, spath = "", "", 0, None
+    display = foxglove.Display(tf_hz=foxglove_hz)
     if scenario is not None:
         from shipsync.config.scenario import load_scenario
 
         sc = load_scenario(scenario)
         text, name, seed, spath = sc.text, sc.name, sc.seed, sc.path
+        display = foxglove.display_of(sc, foxglove_hz)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -81,7 +87,7 @@ def main(opts: BusOptions, out_dir: Path, *, scenario: Path | None = None, flush
     try:
         writer = mcaplog.RunWriter(path, run_id=opts.run_id, scenario_text=text, scenario_name=name, seed=seed,
                                    scenario_path=spath, writer="shipsync-logger", time_base="sim",
-                                   flush_interval_s=flush_ms / 1000.0, extra_metadata=extra)
+                                   flush_interval_s=flush_ms / 1000.0, extra_metadata=extra, display=display)
     except OSError as exc:
         raise UserError(f"{path}: cannot write: {exc.strerror or exc}") from None
     status = "clean"
@@ -253,6 +259,9 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--segment", type=int, default=0, metavar="N",
                         help="a restarted logger: write DIR/run-N.mcap, continuing segment N-1 (default 0: "
                              "DIR/run.mcap)")
+    parser.add_argument("--foxglove-hz", type=foxglove_rate, default=foxglove.TF_HZ, metavar="HZ",
+                        help="ship transforms for Foxglove's 3D panel per second of sim time, on /foxglove/tf "
+                             f"beside the hulls on /foxglove/scene (default {foxglove.TF_HZ:g}; 0: neither)")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     if not 1.0 <= args.flush_ms <= 100.0:
@@ -271,7 +280,7 @@ def cli(argv: list[str] | None = None) -> int:
     try:
         return main(opts, args.out or Path("runs") / opts.run_id, scenario=args.scenario,
                     flush_ms=args.flush_ms, health_hz=args.health_hz, stop=stop, on_ready=ready,
-                    segment=max(0, args.segment))
+                    segment=max(0, args.segment), foxglove_hz=args.foxglove_hz)
     except UserError as exc:
         print(f"shipsync-logger: error: {exc}", file=sys.stderr)
         return 2

@@ -87,6 +87,7 @@ def _legacy_sim_span(rec: mcaplog.Recording) -> tuple[float, float] | None:
 
 
 def _verify(rec: mcaplog.Recording) -> dict[str, Any]:
+    from shipsync.log import foxglove
     from shipsync.wire import contract
 
     counts: dict[str, int] = {}
@@ -104,7 +105,8 @@ def _verify(rec: mcaplog.Recording) -> dict[str, Any]:
         if ch.kind:
             parser = parsers.get(ch.kind)
             if parser is None:
-                parser = parsers[ch.kind] = contract.proto_class(ch.kind)().ParseFromString
+                cls = foxglove.proto_class(ch.kind) if ch.kind in foxglove.KINDS else contract.proto_class(ch.kind)
+                parser = parsers[ch.kind] = cls().ParseFromString
             try:
                 parser(data)
             except Exception:  # protobuf's DecodeError and, on some inputs, other errors: all mean "does not decode"

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from shipsync.config.cliargs import add_node_argument
+from shipsync.config.cliargs import add_node_argument, foxglove_rate
 from shipsync.config.scenario import load_scenario, parse_set_option
 from shipsync.engine.faults import Fault, parse_fault
 from shipsync.engine.metrics import write_metrics
@@ -52,6 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], type=_set, metavar="KEY=VALUE", dest="overrides",
                    help="override a scenario key, e.g. environment.current_speed=0.5 (repeatable; VALUE in TOML)")
     p.add_argument("--no-mcap", action="store_true", help="do not write run.mcap")
+    p.add_argument("--foxglove-hz", type=foxglove_rate, default=None, metavar="HZ",
+                   help="ship transforms for Foxglove's 3D panel per second of sim time in run.mcap, beside the "
+                        "hulls (default 10; 0: neither)")
     p.add_argument("--no-report", action="store_true", help="do not draw report.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
     add_node_argument(p)
@@ -88,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
 
     def go(progress: Callable[[int, int], None] | None = None) -> SimRun:
         return run_scenario(sc, out, faults=args.fault, mcap=not args.no_mcap, keep_series=not args.no_report,
-                       progress=progress)
+                       progress=progress, foxglove_hz=args.foxglove_hz)
 
     if sys.stderr.isatty() and not args.quiet:
         from rich.progress import Progress

@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from shipsync.config.cliargs import add_node_argument, nonneg, port
+from shipsync.config.cliargs import add_node_argument, foxglove_rate, nonneg, port
 from shipsync.errors import UserError
 from shipsync.nodes.graph import GRAPH, LISTENERS, NODES
 from shipsync.nodes.registry import check as check_nodes
@@ -104,6 +104,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grpc-port", type=port, default=9876, metavar="PORT",
                         help="--viewer web|spawn: the viewer's gRPC port on 127.0.0.1 (default 9876)")
     parser.add_argument("--no-logger", action="store_true", help="do not record DIR/run.mcap")
+    parser.add_argument("--foxglove-hz", type=foxglove_rate, default=None, metavar="HZ",
+                        help="the logger's ship transforms for Foxglove's 3D panel per second of sim time, beside "
+                             "the hulls (default 10; 0: neither)")
     parser.add_argument("--speed", type=float, default=None, metavar="X",
                         help="real time: sim seconds per wall second (default 1); "
                              "lockstep: at most X (default: as fast as it goes)")
@@ -412,7 +415,8 @@ def _plan(args: argparse.Namespace, sc: Any, out: Path, bus_args: list[str]) -> 
         listeners.append(name)
 
     if not args.no_logger and _module_exists(NODES["logger"].module):
-        listener("logger", [*py, NODES["logger"].module, "--scenario", sc.path, "--out", str(out), *bus_args])
+        fox = [] if args.foxglove_hz is None else ["--foxglove-hz", str(args.foxglove_hz)]
+        listener("logger", [*py, NODES["logger"].module, "--scenario", sc.path, "--out", str(out), *fox, *bus_args])
     viewer = args.viewer or _default_viewer()
     if viewer != "none" and _module_exists(NODES["viewer"].module):
         ports = ["--web-port", str(args.web_port), "--grpc-port", str(args.grpc_port),

@@ -51,3 +51,14 @@ def port(text: str) -> int:
     if not 1 <= v <= 65535:
         raise argparse.ArgumentTypeError(f"{v} is not within 1-65535")
     return v
+
+
+def foxglove_rate(text: str) -> float:
+    """An argparse ``type`` for ``--foxglove-hz``: 0 (no Foxglove display channels) or 0.01–1000 Hz."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v == 0.0 or 0.01 <= v <= 1000.0):
+        raise argparse.ArgumentTypeError(f"{v:g}: must be 0 (none) or within 0.01-1000 Hz")
+    return v

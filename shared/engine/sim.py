@@ -249,18 +249,24 @@ class SimRun:
 def run_scenario(sc: Scenario, out: Path | None = None, *, faults: Sequence[Fault] = (), mcap: bool = True,
             wire: bool = False, restarts: Mapping[str, float] | None = None, health: bool = True,
             keep_series: bool = False, progress: Callable[[int, int], None] | None = None,
-            on_tick: Callable[[Delivery], Callable[[int, float], None]] | None = None) -> SimRun:
+            on_tick: Callable[[Delivery], Callable[[int, float], None]] | None = None,
+            foxglove_hz: float | None = None) -> SimRun:
     """Run ``sc``: the scenario's ``[[faults]]`` then ``faults`` (as ``--fault`` does in a service).
 
     The wire delivery is used when there are faults or ``restarts`` (or ``wire``), the direct one
-    otherwise. ``mcap`` and ``out``: write ``out/run.mcap``. ``on_tick(delivery)`` makes the per-tick hook."""
+    otherwise. ``mcap`` and ``out``: write ``out/run.mcap``, with the Foxglove display channels at
+    ``foxglove_hz`` (default :data:`shipsync.log.foxglove.TF_HZ`; 0: none). ``on_tick(delivery)`` makes the
+    per-tick hook."""
     faults = (*scenario_faults(sc), *faults)
     writer = None
     if mcap and out is not None:
+        from shipsync.log.foxglove import TF_HZ, display_of
         from shipsync.log.mcaplog import RunWriter
 
+        display = display_of(sc, TF_HZ if foxglove_hz is None else foxglove_hz)
         writer = RunWriter(out / "run.mcap", run_id=SIM_RUN_ID, scenario_text=sc.text, scenario_name=sc.name,
-                           seed=sc.seed, scenario_path=sc.path, writer="shipsync-sim", time_base="sim")
+                           seed=sc.seed, scenario_path=sc.path, writer="shipsync-sim", time_base="sim",
+                           display=display)
     try:
         delivery: Delivery
         if faults or restarts or wire:

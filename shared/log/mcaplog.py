@@ -7,6 +7,10 @@ Channels
     ``message_encoding`` is ``protobuf``; channel metadata ``{"suffix": suffix, "kind": kind}``.
     A key outside the bus contract is still recorded, on a channel without schema
     (``schema_id`` 0, ``message_encoding`` ``application/octet-stream``, ``kind`` ``""``).
+    Beside them, outside ``shipsync/``, the display channels for Foxglove's 3D panel, ``/foxglove/tf``
+    and ``/foxglove/scene`` (metadata ``{"kind": schema name, "display": "foxglove"}``, sequence 0, not
+    audited; :mod:`shipsync.log.foxglove`), derived from the ``state/{ship}`` messages as they are
+    written. They are no bus keys: readers that select by predicate (replay, the viewer) never see them.
 Schemas
     One per message kind, registered once: encoding ``protobuf``, name
     :func:`shipsync.wire.contract.schema_name` (``shipsync.ShipState`` …, ``foxglove.PoseInFrame`` for
@@ -49,7 +53,8 @@ Metadata
     ``seed``, ``writer`` (``shipsync-sim`` / ``shipsync-logger``), ``time_base``, ``time_epoch_ns``,
     ``created_utc``,
     ``git_commit`` and ``git_dirty`` (when the source is a git checkout), ``python`` and
-    ``version.<package>`` for the packages that shape a run, plus any extras the writer passes.
+    ``version.<package>`` for the packages that shape a run, ``foxglove_tf_hz`` when the file has the
+    display channels, plus any extras the writer passes.
 
     ``shipsync.audit`` (written at close): per-channel sequence audit of what the bus lost before the
     writer saw it, key = suffix, value = JSON ``{"count", "first", "last", "missing", "gaps",
@@ -91,6 +96,7 @@ from types import TracebackType
 from typing import IO, Any, NamedTuple
 
 from shipsync.errors import UserError
+from shipsync.log import foxglove
 from shipsync.wire import contract
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -604,6 +610,7 @@ class _Chan:
     kind: str
     audit: SeqAudit
     auto_seq: int = 0
+    ship: str | None = None  # ``state/{ship}`` with a display: its states feed ``/foxglove/tf``
 
 
 class RunWriter:
@@ -618,7 +625,7 @@ class RunWriter:
                  seed: int = 0, scenario_path: str | Path | None = None, writer: str = "shipsync-sim",
                  time_base: str = "sim", compression: str = "zstd",
                  flush_interval_s: float = DEFAULT_FLUSH_S, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 extra_metadata: dict[str, str] | None = None) -> None:
+                 extra_metadata: dict[str, str] | None = None, display: foxglove.Display | None = None) -> None:
         self.run_id = run_id
         self.root = contract.root(run_id) + "/"
         self.path = Path(path)
@@ -640,6 +647,16 @@ class RunWriter:
         self._sim_log_time = time_base == "sim"
         if self._sim_log_time:
             meta["time_epoch_ns"] = "0"  # sim t = 0 is log time 0
+        # the Foxglove display channels (:mod:`shipsync.log.foxglove`): at sim times only
+        self._display = display if display is not None and display.enabled and self._sim_log_time else None
+        self._display_puts: dict[str, Callable[[int, int, int, bytes], None]] = {}
+        self._next_tf: dict[str, int] = {}  # per ship: the sim time (ns) its next transform is due
+        self._next_scene = 0
+        self._tf_period = self._scene_period = 0
+        if self._display is not None:
+            meta["foxglove_tf_hz"] = f"{self._display.tf_hz:g}"
+            self._tf_period = round(1e9 / self._display.tf_hz)
+            self._scene_period = max(self._tf_period, round(self._display.scene_period_s * 1e9))
         meta.update(environment_metadata())
         meta.update(extra_metadata or {})
         self._sink.add_metadata(META_RUN, meta)
@@ -670,7 +687,35 @@ class RunWriter:
         else:
             cid = self._sink.add_channel(self.root + suffix, RAW_ENCODING, 0, {"suffix": suffix, "kind": ""})
         ch = self._channels[suffix] = _Chan(cid, kind, SeqAudit())
+        if self._display is not None and kind == "ShipState" and suffix.startswith("state/"):
+            ch.ship = suffix[len("state/"):]
+            self._next_tf.setdefault(ch.ship, 0)
         return ch
+
+    # -- the display channels ------------------------------------------------------------------
+    def _show(self, ship: str, ns: int, eta: Any) -> None:
+        """A ship's true state at sim time ``ns`` whose transform is due: ``world → ship`` on
+        ``/foxglove/tf``, preceded, when due, by a scene and ``enu → world``. Nothing here is on the bus
+        or in the audit: the display channels have no sequence numbers (0)."""
+        period = self._tf_period
+        self._next_tf[ship] = (ns // period + 1) * period
+        puts = self._display_puts
+        if ns >= self._next_scene:
+            assert self._display is not None
+            sp = self._scene_period
+            self._next_scene = (ns // sp + 1) * sp
+            self._display_put(foxglove.SCENE_KIND)(ns, time.time_ns(), 0, foxglove.scene_update(ns, self._display))
+            self._display_put(foxglove.TRANSFORM_KIND)(ns, time.time_ns(), 0, foxglove.enu_transform(ns))
+        puts[foxglove.TRANSFORM_KIND](ns, time.time_ns(), 0, foxglove.ship_transform(ns, ship, eta))
+
+    def _display_put(self, kind: str) -> Callable[[int, int, int, bytes], None]:
+        """The sink's appender of a display channel (size-only cuts: every writer calls :meth:`tick`)."""
+        put = self._display_puts.get(kind)
+        if put is None:
+            sid = self._sink.add_schema(kind, ENCODING, foxglove.descriptor_set(kind))
+            cid = self._sink.add_channel(foxglove.TOPICS[kind], ENCODING, sid, {"kind": kind, "display": "foxglove"})
+            put = self._display_puts[kind] = self._sink.appender(cid)
+        return put
 
     def write(self, suffix: str, kind: str, data: bytes, *, log_time_ns: int, publish_time_ns: int,
               sequence: int | None) -> None:
@@ -733,7 +778,28 @@ class RunWriter:
                 extend(data)
                 if len(buf) >= limit:
                     flush()
-        return put
+        ship = ch.ship
+        if ship is None or not numbered:
+            return put
+        nxt, show = self._next_tf, self._show
+
+        def put_state(msg: Any) -> None:  # the numbered put, plus the state's transform when one is due
+            ns, seq = round(msg.stamp * 1e9), msg.seq
+            if seq == a._next:
+                a.count += 1
+                a._next = seq + 1
+                a.last = seq
+            else:
+                audit(seq)
+            data = encode(msg)
+            extend_idx((ns, len(buf)))
+            extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, now()))
+            extend(data)
+            if len(buf) >= limit:
+                flush()
+            if ns >= nxt[ship]:
+                show(ship, ns, msg.eta)
+        return put_state
 
     @property
     def received(self) -> int:
@@ -776,6 +842,14 @@ class RunWriter:
             # no stamp of its own: placed at the latest sim time seen
             self._sink.add_message(ch.cid, self.last_stamp_ns if stamp_ns is None else stamp_ns, received_ns,
                                    seq, data)
+            ship = ch.ship
+            if ship is not None and stamp_ns is not None and stamp_ns >= self._next_tf[ship]:
+                try:
+                    st = contract.decode("ShipState", data)
+                except contract.ContractError:
+                    return  # its stamp read, the rest not: no pose to show
+                if contract.finite(st):
+                    self._show(ship, stamp_ns, st.eta)
             return
         if received_ns < self._last_log_time:
             received_ns = self._last_log_time
@@ -834,6 +908,7 @@ class ChannelInfo:
     schema_name: str
     message_encoding: str
     count: int
+    bus: bool = True  # a bus key (``shipsync/…``); False: a display channel such as ``/foxglove/tf``
 
 
 def _suffix_of_topic(topic: str) -> str:
@@ -897,7 +972,8 @@ class Recording:
             if kind is None:
                 kind = _kind_of_schema(schema.name if schema else "")
             self.channels[cid] = ChannelInfo(cid, ch.topic, suffix, kind, schema.name if schema else "",
-                                             ch.message_encoding, counts.get(cid, 0))
+                                             ch.message_encoding, counts.get(cid, 0),
+                                             ch.topic.startswith(contract.PREFIX + "/"))
 
     def close(self) -> None:
         self._f.close()
@@ -964,8 +1040,8 @@ class Recording:
                  start_ns: int | None = None, end_ns: int | None = None) -> Iterator[LoggedMessage]:
         """Messages in log-time order (file order among equal times), with CRCs checked.
 
-        ``suffixes``: a collection of suffixes or a predicate on the suffix; ``start_ns``/``end_ns``:
-        absolute log times, both inclusive.
+        ``suffixes``: a collection of suffixes or a predicate on the suffix (see :meth:`channel_ids`: the
+        display channels only when named); ``start_ns``/``end_ns``: absolute log times, both inclusive.
         """
         chans = {cid: (c.suffix, c.kind) for cid, c in self.channels.items()}
         for cid, _seq, data, lt, pt in self.ordered(suffixes=suffixes, start_ns=start_ns, end_ns=end_ns):
@@ -973,10 +1049,12 @@ class Recording:
             yield LoggedMessage(s, k, data, lt, pt)
 
     def channel_ids(self, suffixes: Iterable[str] | Callable[[str], bool] | None) -> set[int]:
+        """The channels of ``suffixes``: None or a predicate select among the bus channels only (what
+        replay and the viewer read); a display channel (``/foxglove/tf`` …) is read when named."""
         if suffixes is None:
-            return set(self.channels)
+            return {cid for cid, c in self.channels.items() if c.bus}
         if callable(suffixes):
-            return {cid for cid, c in self.channels.items() if suffixes(c.suffix)}
+            return {cid for cid, c in self.channels.items() if c.bus and suffixes(c.suffix)}
         names = set(suffixes)
         return {cid for cid, c in self.channels.items() if c.suffix in names}
 
@@ -1270,7 +1348,7 @@ def recover_file(src: str | Path, dst: str | Path) -> RecoverReport:
         sink.add_attachment(a.name, a.media_type, a.data, log_time=a.log_time, create_time=a.create_time)
     sid_map: dict[int, int] = {}
     cid_map: dict[int, tuple[int, str, str, SeqAudit]] = {}
-    undecodable = unknown = 0
+    undecodable = unknown = shown = 0
     for cid, m in msgs:
         out = cid_map.get(cid)
         if out is None:
@@ -1286,6 +1364,11 @@ def recover_file(src: str | Path, dst: str | Path) -> RecoverReport:
             out = cid_map[cid] = (sink.add_channel(ch.topic, ch.message_encoding, new_sid, ch.metadata),
                                   suffix, kind, SeqAudit())
         new_cid, suffix, kind, audit = out
+        if kind in foxglove.KINDS:  # a display channel: not a bus key, not audited
+            sink.add_message(new_cid, m.log_time, m.publish_time, m.sequence, m.data)
+            rep.per_channel[suffix] = rep.per_channel.get(suffix, 0) + 1
+            shown += 1
+            continue
         if kind:
             if peek_stamp(kind, m.data) is None:
                 undecodable += 1
@@ -1303,8 +1386,9 @@ def recover_file(src: str | Path, dst: str | Path) -> RecoverReport:
     if msgs:
         rep.first_ns = min(m.log_time for _, m in msgs)
         rep.last_ns = max(m.log_time for _, m in msgs)
-    audit_map = {s: a.as_dict() for _, s, _, a in sorted(cid_map.values(), key=lambda t: t[1])}
-    sink.add_metadata(META_AUDIT, audit_metadata(audit_map, status="recovered", received=len(msgs),
+    audit_map = {s: a.as_dict() for _, s, k, a in sorted(cid_map.values(), key=lambda t: t[1])
+                 if k not in foxglove.KINDS}
+    sink.add_metadata(META_AUDIT, audit_metadata(audit_map, status="recovered", received=len(msgs) - shown,
                                                  undecodable=undecodable, unknown_keys=unknown))
     sink.add_metadata(META_RECOVERED, {
         "source": str(src), "source_size": str(size), "stopped_at": str(rep.stopped_at),

@@ -172,7 +172,8 @@ def test_a_lockstep_run_is_recorded_completely_and_equals_the_sim(tmp_path: Path
         out: dict[str, list[tuple[int, bytes]]] = {}
         with path.open("rb") as f:
             for _s, ch, m in SeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
-                out.setdefault(ch.topic.split("/", 2)[2], []).append((m.sequence, m.data))
+                if ch.topic.startswith("shipsync/"):  # the bus keys (the display channels: tests/test_foxglove.py)
+                    out.setdefault(ch.topic.split("/", 2)[2], []).append((m.sequence, m.data))
         return out
 
     live, ref = read(tmp_path / "up" / "run.mcap"), read(tmp_path / "sim" / "run.mcap")

@@ -36,7 +36,8 @@ def sim_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _counts(path: Path) -> Counter[str]:
     with path.open("rb") as f:
-        return Counter(ch.topic.split("/", 2)[2] for _s, ch, _m in
+        # a bus key's suffix; a display channel (/foxglove/…) goes by its topic
+        return Counter(ch.topic.split("/", 2)[2] if ch.topic.startswith("shipsync/") else ch.topic for _s, ch, _m in
                        NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False))
 
 

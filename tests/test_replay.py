@@ -115,6 +115,8 @@ def _expected(path: Path, *, start: float | None = None, end: float | None = Non
         t0 = summary.statistics.message_start_time
         out = []
         for _s, ch, m in r.iter_messages(log_time_order=True):
+            if not ch.topic.startswith("shipsync/"):  # a display channel (/foxglove/…): no bus key, not replayed
+                continue
             suffix = ch.topic.split("/", 2)[2]
             rel = m.log_time - t0
             if start is not None and rel < round(start * 1e9):

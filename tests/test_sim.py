@@ -105,7 +105,8 @@ def _read_mcap(path: Path) -> tuple[dict[str, Any], dict[str, list[Any]]]:
 def test_run_mcap_reads_back_independently(run_dir: Path) -> None:
     channels, by_topic = _read_mcap(run_dir / "run.mcap")
     topics = {f"shipsync/sim/{s}" for s in SUFFIXES}
-    assert set(channels) == topics  # one channel per key
+    # one channel per key, and beside them the display channels for Foxglove (tests/test_foxglove.py)
+    assert set(channels) == topics | {"/foxglove/tf", "/foxglove/scene"}
     assert len({c.id for c in channels.values()}) == len(channels)
     for s in SUFFIXES:
         assert by_topic[f"shipsync/sim/{s}"], s

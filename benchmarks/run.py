@@ -50,6 +50,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("view", "bench_view", "Viewing a recording", 600),
     Bench("memory", "bench_memory", "Memory against run length", 1200),
     Bench("batch", "bench_batch", "Campaign throughput: the batch engine", 1500),
+    Bench("foxglove", "bench_foxglove", "What the Foxglove display channels cost `shipsync sim`", 900),
 )
 BUDGET_S = 30 * 60
 
@@ -578,6 +579,24 @@ def render_memory(d: dict[str, Any]) -> Section:
     return s
 
 
+def render_foxglove(d: dict[str, Any]) -> Section:
+    s = Section("What the Foxglove display channels cost `shipsync sim`")
+    cpu, size = d["cpu_us_per_tick"], d["mcap_bytes"]
+    s.body += [f"`shipsync sim paper` in process, {d['pairs']} interleaved pairs of {f3(d['ticks'])} ticks, with "
+               f"the display channels at {f3(d['tf_hz'])} Hz of sim time and without (`--foxglove-hz 0`); CPU time "
+               f"(`time.process_time`) a tick; load average {f3(d['loadavg_start'][0])} at the start:", ""]
+    s.body += table(["", "with", "without"], [
+        ["CPU µs a tick, median", f3(cpu["with"]), f3(cpu["without"])],
+        ["run.mcap bytes", f3(size.get("on")), f3(size.get("off"))],
+    ])
+    extra, base = num(cpu["pairwise_diff_median"]), num(cpu["without"])
+    frac = None if extra is None or not base else extra / base
+    s.figures.append(Figure("Foxglove display channels, extra CPU a tick of `shipsync sim paper` (pairwise median)",
+                            f"{f3(extra, 'µs')} ({f3(None if frac is None else 100 * frac)} %)", "≤ 5 % of a tick",
+                            verdict(None if frac is None else frac <= 0.05), "foxglove"))
+    return s
+
+
 def render_generic(title: str, d: Any) -> Section:
     s = Section(title)
     flat: list[list[str]] = []
@@ -602,7 +621,7 @@ def render_generic(title: str, d: Any) -> Section:
 
 RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
     "sim": render_sim, "bus": render_bus, "dora": render_dora, "logging": render_logging, "view": render_view,
-    "memory": render_memory, "batch": render_batch,
+    "memory": render_memory, "batch": render_batch, "foxglove": render_foxglove,
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {

@@ -650,8 +650,9 @@ class RunWriter:
         # the Foxglove display channels (:mod:`shipsync.log.foxglove`): at sim times only
         self._display = display if display is not None and display.enabled and self._sim_log_time else None
         self._display_puts: dict[str, Callable[[int, int, int, bytes], None]] = {}
-        self._next_tf: dict[str, int] = {}  # per ship: the sim time (ns) its next transform is due
-        self._next_scene = 0
+        self._next_tf: dict[str, list[int]] = {}  # per ship, a cell: the sim time (ns) its next transform is due
+        self._next_scene = [0]
+        self._tf_cid = 0  # /foxglove/tf, once written to
         self._tf_period = self._scene_period = 0
         if self._display is not None:
             meta["foxglove_tf_hz"] = f"{self._display.tf_hz:g}"
@@ -689,7 +690,7 @@ class RunWriter:
         ch = self._channels[suffix] = _Chan(cid, kind, SeqAudit())
         if self._display is not None and kind == "ShipState" and suffix.startswith("state/"):
             ch.ship = suffix[len("state/"):]
-            self._next_tf.setdefault(ch.ship, 0)
+            self._next_tf.setdefault(ch.ship, [0])
         return ch
 
     # -- the display channels ------------------------------------------------------------------
@@ -698,12 +699,12 @@ class RunWriter:
         ``/foxglove/tf``, preceded, when due, by a scene and ``enu → world``. Nothing here is on the bus
         or in the audit: the display channels have no sequence numbers (0)."""
         period = self._tf_period
-        self._next_tf[ship] = (ns // period + 1) * period
+        self._next_tf[ship][0] = (ns // period + 1) * period
         puts = self._display_puts
-        if ns >= self._next_scene:
+        if ns >= self._next_scene[0]:
             assert self._display is not None
             sp = self._scene_period
-            self._next_scene = (ns // sp + 1) * sp
+            self._next_scene[0] = (ns // sp + 1) * sp
             self._display_put(foxglove.SCENE_KIND)(ns, time.time_ns(), 0, foxglove.scene_update(ns, self._display))
             self._display_put(foxglove.TRANSFORM_KIND)(ns, time.time_ns(), 0, foxglove.enu_transform(ns))
         puts[foxglove.TRANSFORM_KIND](ns, time.time_ns(), 0, foxglove.ship_transform(ns, ship, eta))
@@ -715,6 +716,8 @@ class RunWriter:
             sid = self._sink.add_schema(kind, ENCODING, foxglove.descriptor_set(kind))
             cid = self._sink.add_channel(foxglove.TOPICS[kind], ENCODING, sid, {"kind": kind, "display": "foxglove"})
             put = self._display_puts[kind] = self._sink.appender(cid)
+            if kind == foxglove.TRANSFORM_KIND:
+                self._tf_cid = cid
         return put
 
     def write(self, suffix: str, kind: str, data: bytes, *, log_time_ns: int, publish_time_ns: int,
@@ -781,7 +784,12 @@ class RunWriter:
         ship = ch.ship
         if ship is None or not numbered:
             return put
-        nxt, show = self._next_tf, self._show
+        # the state's transform in line too (foxglove.ship_transform's bytes; the scene and the first one
+        # go through _show): a call or two per tick fewer on the hot loop
+        due, scene_due, show, period = self._next_tf[ship], self._next_scene, self._show, self._tf_period
+        stamp, head, tail = foxglove._timestamp, foxglove._frames(foxglove.WORLD, ship), foxglove._tr_pack
+        sin, cos = math.sin, math.cos
+        tf: list[Any] = []  # /foxglove/tf's message index, once the channel exists
 
         def put_state(msg: Any) -> None:  # the numbered put, plus the state's transform when one is due
             ns, seq = round(msg.stamp * 1e9), msg.seq
@@ -792,13 +800,26 @@ class RunWriter:
             else:
                 audit(seq)
             data = encode(msg)
+            t = now()
             extend_idx((ns, len(buf)))
-            extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, now()))
+            extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, t))
             extend(data)
+            if ns >= due[0]:
+                if ns >= scene_due[0] or not tf:
+                    show(ship, ns, msg.eta)
+                    if not tf:
+                        tf.extend((self._tf_cid, self._sink.open_chunk(self._tf_cid)[1].extend))
+                else:
+                    due[0] = (ns // period + 1) * period
+                    x, y, psi = msg.eta
+                    half = 0.5 * psi
+                    d = stamp(ns) + head + tail(0x22, 27, 0x09, x, 0x11, y, 0x19, 0.0, 0x2A, 36, 0x09, 0.0,
+                                                0x11, 0.0, 0x19, sin(half), 0x21, cos(half))
+                    tf[1]((ns, len(buf)))
+                    extend(pack(OP_MESSAGE, 22 + len(d), tf[0], 0, ns, t))
+                    extend(d)
             if len(buf) >= limit:
                 flush()
-            if ns >= nxt[ship]:
-                show(ship, ns, msg.eta)
         return put_state
 
     @property
@@ -843,7 +864,7 @@ class RunWriter:
             self._sink.add_message(ch.cid, self.last_stamp_ns if stamp_ns is None else stamp_ns, received_ns,
                                    seq, data)
             ship = ch.ship
-            if ship is not None and stamp_ns is not None and stamp_ns >= self._next_tf[ship]:
+            if ship is not None and stamp_ns is not None and stamp_ns >= self._next_tf[ship][0]:
                 try:
                     st = contract.decode("ShipState", data)
                 except contract.ContractError:

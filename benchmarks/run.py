@@ -588,6 +588,8 @@ def render_foxglove(d: dict[str, Any]) -> Section:
     s.body += table(["", "with", "without"], [
         ["CPU µs a tick, median", f3(cpu["with"]), f3(cpu["without"])],
         ["run.mcap bytes", f3(size.get("on")), f3(size.get("off"))],
+        [f"the two state puts of a tick alone ({d['writer']['pairs']} pairs), CPU µs a tick, median",
+         f3(d["writer"]["cpu_us_per_tick_with"]), f3(d["writer"]["cpu_us_per_tick_without"])],
     ])
     extra, base = num(cpu["pairwise_diff_median"]), num(cpu["without"])
     frac = None if extra is None or not base else extra / base

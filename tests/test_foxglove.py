@@ -308,3 +308,18 @@ def test_a_bad_rate_is_a_usage_error(value: str, capsys: pytest.CaptureFixture[s
     with pytest.raises(SystemExit) as exc:
         cli(["sim", "paper", "--foxglove-hz", value])
     assert exc.value.code == 2 and "--foxglove-hz" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_up_passes_the_rate_to_its_logger(tmp_path: Path) -> None:
+    """``up --foxglove-hz 0``: the logger writes no display channels (and the bus channels as ever)."""
+    out = tmp_path / "up"
+    p = subprocess.run([str(BIN / "shipsync"), "up", str(PAPER), "--clock", "lockstep", "--duration", "1",
+                        "--out", str(out), "--viewer", "none", "--foxglove-hz", "0"],
+                       capture_output=True, text=True, timeout=150)
+    assert p.returncode == 0, p.stderr[-2000:]
+    with mcaplog.open_recording(out / "run.mcap") as rec:
+        assert "foxglove_tf_hz" not in rec.run
+        assert all(ch.bus for ch in rec.channels.values())
+        assert {"state/main", "state/supply", "pose/main"} <= {ch.suffix for ch in rec.channels.values()}

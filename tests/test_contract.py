@@ -75,7 +75,7 @@ def test_encode_decode_round_trip(kind: str, data: st.DataObject) -> None:
 
 def test_every_message_kind_is_covered() -> None:
     assert set(MESSAGES) == {"ShipState", "Measurement", "Estimate", "Command", "Mode", "Health", "Tick", "Ack",
-                             "FaultEvent", "Safety"}
+                             "FaultEvent", "Safety", "RefStatus", "ThrusterStatus"}
 
 
 @given(stamp=st.floats(0.0, 1e9, allow_nan=False), x=f64, y=f64, yaw=st.floats(-1e3, 1e3, allow_nan=False))

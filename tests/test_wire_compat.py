@@ -36,7 +36,7 @@ ZERO = {"float": 0.0, "int": 0, "Nanos": 0, "str": "", "bool": False, "Vec3": (0
 
 
 # message kinds the contract gained after the v1 recording was made (it cannot carry them)
-ADDED_SINCE_V1 = frozenset({"Safety"})
+ADDED_SINCE_V1 = frozenset({"Safety", "RefStatus", "ThrusterStatus"})
 
 def strict(v: Any) -> Any:
     """A value in a form where equal means equal: tuples and lists alike, every leaf tagged with its type

@@ -76,6 +76,8 @@ TICK = "clock/tick"
 ACK = "clock/ack/{service}"
 FAULTS = "faults"  # FaultEvents go on faults/{service}: one sequence per injecting service
 ALIVE = "alive/{service}"
+REFS = "refs/{ship}"            # one RefStatus per position reference and fix ([references] on)
+THRUSTERS = "thrusters/{ship}"  # one ThrusterStatus per thruster and tick ([thrusters] on)
 
 
 
@@ -199,6 +201,54 @@ class Health:
     KIND: ClassVar[str] = "Health"
 
 
+class RefStatusKind(IntEnum):
+    """A position reference's standing in the vote (shipsync.ship.references)."""
+    HEALTHY = 0
+    SUSPECT = 1
+    ISOLATED = 2
+
+
+@dataclass(slots=True)
+class RefStatus:
+    """One position reference's fix and its standing in the vote in front of the observer, per fix.
+
+    The voted fix is on ``meas/{ship}``; this says how it came about: the reference's own fix (x, y; the
+    third component 0), its distance from the voted position, its status (:class:`RefStatusKind`) and
+    why (``offset``, ``noise``, ``frozen``, ``disagree``), and when it was isolated (−1: not)."""
+    stamp: float
+    source: str
+    seq: int
+    ship: str
+    name: str
+    kind: str                 # dgnss | range-bearing
+    index: int                # its place among the ship's references
+    status: int               # RefStatusKind
+    reason: str = ""
+    fix: Vec3 = ZERO3         # [x m, y m, 0]
+    deviation_m: float = 0.0  # |fix − voted position| (−1: no vote)
+    isolated_at_s: float = -1.0
+    active: int = 0           # references still voting
+    disagreement: bool = False  # two left and they disagree (neither can be blamed)
+    KIND: ClassVar[str] = "RefStatus"
+
+
+@dataclass(slots=True)
+class ThrusterStatus:
+    """One thruster of a ship, per tick: what the allocation demands and what it delivers, body frame.
+
+    ``demand`` and ``delivered`` are [F_x N, F_y N, azimuth angle rad]; ``fault`` is "" or the fault's
+    kind (``lost``, ``stuck``, ``reduced``) with its value."""
+    stamp: float
+    source: str
+    seq: int
+    ship: str
+    name: str
+    demand: Vec3 = ZERO3
+    delivered: Vec3 = ZERO3
+    fault: str = ""
+    KIND: ClassVar[str] = "ThrusterStatus"
+
+
 @dataclass(slots=True)
 class KeySeq:
     key: str   # suffix below the run root
@@ -253,7 +303,8 @@ class PoseMsg:
 
 
 MESSAGES: dict[str, type] = {
-    c.KIND: c for c in (ShipState, Measurement, Estimate, Command, Mode, Health, Tick, Ack, FaultEvent, Safety)
+    c.KIND: c for c in (ShipState, Measurement, Estimate, Command, Mode, Health, Tick, Ack, FaultEvent, Safety,
+                        RefStatus, ThrusterStatus)
 }
 POSE_KIND = "foxglove.PoseInFrame"
 
@@ -264,6 +315,7 @@ def kind_for_suffix(suffix: str) -> str:
     table = {
         "state": "ShipState", "pose": POSE_KIND, "meas": "Measurement", "est": "Estimate",
         "cmd": "Command", "mode": "Mode", "health": "Health", "faults": "FaultEvent", "safety": "Safety",
+        "refs": "RefStatus", "thrusters": "ThrusterStatus",
     }
     if head == "clock":
         return "Tick" if suffix == TICK else "Ack"
@@ -302,6 +354,10 @@ FIELD_NUMBERS: dict[str, dict[str, int]] = {
     "Safety": {"stamp": 1, "source": 2, "seq": 3, "separation_m": 4, "closing_speed_m_s": 5, "time_to_limit_s": 6,
                "verdict": 7, "danger": 8, "reason": 9, "eta_main": 10, "eta_supply": 11, "fix_age_s": 12,
                "fixes_at_s": 13},
+    "RefStatus": {"stamp": 1, "source": 2, "seq": 3, "ship": 4, "name": 5, "kind": 6, "index": 7, "status": 8,
+                  "reason": 9, "fix": 10, "deviation_m": 11, "isolated_at_s": 12, "active": 13, "disagreement": 14},
+    "ThrusterStatus": {"stamp": 1, "source": 2, "seq": 3, "ship": 4, "name": 5, "demand": 6, "delivered": 7,
+                       "fault": 8},
 }
 # numbers of removed fields, per message (written as `reserved` in shipsync.proto): never to be used again
 RESERVED: dict[str, tuple[int, ...]] = {}

@@ -81,9 +81,10 @@ class PositionReference:
         self._rng = random.Random(seed)
         self._last: Vec2 | None = None
 
-    def measure(self, t: float, x: float, y: float) -> Vec2:
+    def _faulted(self, t: float) -> tuple[float, float, float, bool]:
+        """(bias x, bias y, noise factor, frozen) at t: the constant bias and every fault begun by then."""
         bx, by = self.bias
-        s = self.sigma
+        s = 1.0
         frozen = False
         for f in self.faults:
             if t < f.t0:
@@ -96,11 +97,51 @@ class PositionReference:
                 s *= f.value[0]
             elif f.kind == "freeze":
                 frozen = True
+        return bx, by, s, frozen
+
+    def measure(self, t: float, x: float, y: float) -> Vec2:
+        bx, by, f, frozen = self._faulted(t)
+        s = self.sigma * f
         g = self._rng.gauss
         nx, ny = g(0.0, 1.0), g(0.0, 1.0)  # drawn always: the stream does not depend on the faults
         if frozen and self._last is not None:
             return self._last
         p = (x + bx + s * nx, y + by + s * ny)
+        self._last = p
+        return p
+
+
+class RangeBearingReference(PositionReference):
+    """A relative reference on the supply ship (a laser or microwave range–bearing sensor aimed at the main
+    ship, as used alongside): range ρ and bearing β (in the own body frame) to the main ship's reference
+    point, with noise σ_ρ [m] and σ_β [rad], turned into an own-ship position with the main ship's
+    position as its own reference system gives it over the link (taken as exact here) and the own heading:
+
+    .. math:: \\rho = |p_m - p|,\\ \\beta = \\operatorname{atan2}(y_m - y, x_m - x) - \\psi,\\qquad
+       \\hat p = p_m - (\\rho + \\sigma_\\rho w_1)\\,[\\cos, \\sin](\\beta + \\sigma_\\beta w_2 + \\psi)
+
+    Its faults act on that position as a DGNSS's do (offsets in NED metres; ``noise`` scales σ_ρ and σ_β).
+    For the vote it counts with the per-axis σ of its position error at the nominal range ρ_0,
+    :math:`\\sqrt{(\\sigma_\\rho^2 + \\rho_0^2\\sigma_\\beta^2)/2}` (:meth:`sigma_at`)."""
+
+    def __init__(self, name: str, sigma_range: float, sigma_bearing: float, rho0: float,
+                 faults: tuple[RefFault, ...] = (), seed: int = 0) -> None:
+        super().__init__(name, self.sigma_at(sigma_range, sigma_bearing, rho0), (0.0, 0.0), faults, seed)
+        self.sigma_range, self.sigma_bearing = sigma_range, sigma_bearing
+
+    @staticmethod
+    def sigma_at(sigma_range: float, sigma_bearing: float, rho: float) -> float:
+        return math.sqrt(0.5 * (sigma_range ** 2 + (rho * sigma_bearing) ** 2))
+
+    def measure_relative(self, t: float, x: float, y: float, psi: float, xm: float, ym: float) -> Vec2:
+        bx, by, f, frozen = self._faulted(t)
+        g = self._rng.gauss
+        n1, n2 = g(0.0, 1.0), g(0.0, 1.0)
+        if frozen and self._last is not None:
+            return self._last
+        rho = math.hypot(xm - x, ym - y) + f * self.sigma_range * n1
+        a = math.atan2(ym - y, xm - x) + f * self.sigma_bearing * n2  # β + ψ: the bearing in NED
+        p = (xm - rho * math.cos(a) + bx, ym - rho * math.sin(a) + by)
         self._last = p
         return p
 
@@ -144,10 +185,19 @@ class Voter:
         self.states = [RefState() for _ in self.sigmas]
         self._win = [_Window() for _ in self.sigmas]
         self._pair = _Window()
+        self._scale = list(self.sigmas)
 
     def threshold(self, i: int) -> float:
         """T_m of reference i [m]."""
-        return self.bias_tol + self.k * self.sigmas[i] / math.sqrt(self.W)
+        return self.bias_tol + self.k * self._scale[i] / math.sqrt(self.W)
+
+    def _rescale(self, active: list[int]) -> None:
+        """The σ each test divides by: σ_i, but no less than the median σ of the active references. A
+        deviation from the median carries the median's noise too: a reference much more precise than the
+        others (a laser beside DGNSS) would otherwise fail the noise test on their noise. Equal σ: σ_i."""
+        med = _median(sorted(self.sigmas[i] for i in active))
+        for i in active:
+            self._scale[i] = max(self.sigmas[i], med)
 
     @staticmethod
     def _push(w: _Window, e: Vec2, W: int) -> None:
@@ -171,7 +221,7 @@ class Voter:
         if math.hypot(mx, my) > self.threshold(i):
             out.append("offset")
         if len(w.d2) >= self.W - 1 and \
-                _median(sorted(w.d2)) / (4.0 * math.log(2.0) * self.sigmas[i] ** 2) > self.k_var:
+                _median(sorted(w.d2)) / (4.0 * math.log(2.0) * self._scale[i] ** 2) > self.k_var:
             out.append("noise")
         return out
 
@@ -200,6 +250,7 @@ class Voter:
         active = [i for i, s in enumerate(self.states) if s.status != "isolated"]
         disagreement = False
         if len(active) >= 3:
+            self._rescale(active)
             xs = sorted(meas[i][0] for i in active)
             ys = sorted(meas[i][1] for i in active)
             med = (_median(xs), _median(ys))

@@ -110,7 +110,7 @@ def test_every_schema_key_is_a_typed_attribute_and_back() -> None:
     sc = load_scenario(SCENARIOS / "paper.toml")
     specs = SCHEMA | {"plan": PLAN_KEYS}
     extra = {"": {"path", "text", "sensors", "faults", "nodes", *TYPED}, "main": {"plan"},
-             "thrusters": {"faults"}}  # not keys of their table
+             "thrusters": {"faults"}, "references": {"main", "supply", "faults"}}  # not keys of their table
     names = {t: {attribute_name(t, k) for k in spec} for t, spec in specs.items()}
     objs = _typed_objects(sc)
     assert set(objs) == set(specs)

@@ -214,8 +214,45 @@ SEA: dict[str, dict[str, tuple[Any, Any, Any, str]]] = {
         "enabled": (bool, False, None, "true: the supply ship's plant allocates τ to its thrusters and applies "
                     "what they deliver (shared/ship/thrusters.py: paper_thrusters)"),
     },
+    # the vote in front of the observer (shared/ship/references.py: Voter); the references themselves are
+    # [[references.main]] / [[references.supply]] (REFERENCE_KEYS), their faults [[references.faults]]
+    "references": {
+        "window": (int, 10, lambda x: 2 <= x <= 1000, "must be ≥ 2 and ≤ 1000 (fixes in the voting window)"),
+        "k": (NUM, 6.0, _pos, "must be > 0 (offset test: bias_tol_m + k σ/√window)"),
+        "bias_tol_m": (NUM, 1.0, _nonneg, "must be ≥ 0 (offset a reference may keep, m)"),
+        "k_var": (NUM, 9.0, _pos, "must be > 0 (noise test: variance ratio)"),
+        "freeze_samples": (int, 5, lambda x: 2 <= x <= 1000, "must be ≥ 2 and ≤ 1000 (identical fixes that "
+                           "mean frozen)"),
+        "confirm": (int, 3, lambda x: 1 <= x <= 1000, "must be ≥ 1 and ≤ 1000 (suspect fixes in a row before "
+                    "a reference is isolated)"),
+    },
 }
 SCHEMA.update(SEA)
+# [[references.main]], [[references.supply]]: a ship's position references (none: the [sensor] alone)
+REFERENCE_KINDS = ("dgnss", "range-bearing")
+_REF_NAME = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
+REFERENCE_KEYS: dict[str, tuple[Any, Any, Any, str]] = {
+    "name": (str, _REQ, lambda s: bool(_REF_NAME.match(s)), "must be 1–40 letters, digits, _ or -"),
+    "kind": (str, "dgnss", lambda s: s in REFERENCE_KINDS, "must be 'dgnss' or 'range-bearing' (to the main "
+             "ship, on the supply ship only)"),
+    "sigma_m": (NUM, 0.3, _nonneg, "must be ≥ 0 (dgnss: noise per axis, m)"),
+    "bias": ("vec2", [], None, "[x m, y m] (dgnss: a constant bias)"),
+    "sigma_range_m": (NUM, 0.1, _nonneg, "must be ≥ 0 (range-bearing: range noise, m)"),
+    "sigma_bearing_deg": (NUM, 0.1, _nonneg, "must be ≥ 0 (range-bearing: bearing noise, deg)"),
+}
+# [[references.faults]]: a reference's fault from a time on (shared/ship/references.py: RefFault)
+REFERENCE_FAULT_KINDS = ("jump", "drift", "bias", "noise", "freeze")
+REFERENCE_FAULT_KEYS: dict[str, tuple[Any, Any, Any, str]] = {
+    "ship": (str, _REQ, lambda s: s in ("main", "supply"), "must be 'main' or 'supply'"),
+    "reference": (str, _REQ, None, ""),
+    "kind": (str, _REQ, lambda s: s in REFERENCE_FAULT_KINDS, f"must be one of {', '.join(REFERENCE_FAULT_KINDS)}"),
+    "at_s": (NUM, _REQ, _nonneg, "must be ≥ 0"),
+    "value": ("vec2", [], None, "jump, bias: [dx m, dy m]; drift: [vx m/s, vy m/s] (NED)"),
+    "factor": (NUM, 1.0, _pos, "must be > 0 (noise: σ times this)"),
+    "duration_s": (NUM, 0.0, _nonneg, "must be ≥ 0 (jump: how long; 0: for good)"),
+}
+MAX_REFERENCES = 16              # per ship
+MAX_REFERENCE_FAULTS = 100
 # [[thrusters.faults]]: a thruster's fault from a time on (shared/ship/thrusters.py: Fault)
 THRUSTER_NAMES = ("bow1", "bow2", "az_port", "az_stbd")
 THRUSTER_FAULT_KEYS: dict[str, tuple[Any, Any, Any, str]] = {
@@ -479,12 +516,55 @@ class ThrustersConfig:
     faults: tuple[ThrusterFaultConfig, ...]
 
 
+@dataclass(frozen=True, slots=True)
+class ReferenceConfig:
+    """One ``[[references.{ship}]]`` entry: a position reference."""
+
+    name: str
+    kind: str                          # "dgnss" or "range-bearing"
+    sigma_m: float                     # dgnss, per axis
+    bias: tuple[float, float] | None   # dgnss
+    sigma_range_m: float               # range-bearing
+    sigma_bearing: float               # range-bearing, rad
+
+
+@dataclass(frozen=True, slots=True)
+class ReferenceFaultConfig:
+    """One ``[[references.faults]]`` entry."""
+
+    ship: str
+    reference: str
+    kind: str
+    at_s: float
+    value: tuple[float, float] | None
+    factor: float
+    duration_s: float   # 0: for good
+
+
+@dataclass(frozen=True, slots=True)
+class ReferencesConfig:
+    """``[references]``: the vote's parameters, each ship's references (none: off) and their faults."""
+
+    window: int
+    k: float
+    bias_tol_m: float
+    k_var: float
+    freeze_samples: int
+    confirm: int
+    main: tuple[ReferenceConfig, ...]
+    supply: tuple[ReferenceConfig, ...]
+    faults: tuple[ReferenceFaultConfig, ...]
+
+    def of(self, ship: str) -> tuple[ReferenceConfig, ...]:
+        return self.main if ship == "main" else self.supply
+
+
 # table -> its typed configuration, an attribute of Scenario under the table's name
 TYPED: dict[str, type] = {
     "main": MainShipConfig, "supply": ShipConfig, "offset": OffsetConfig, "controller": ControllerConfig,
     "environment": EnvironmentConfig, "evaluation": EvaluationConfig, "breakaway": BreakawayConfig,
     "watchdog": WatchdogConfig, "safety": SafetyConfig, "waves": WavesConfig, "wind": WindConfig,
-    "interaction": InteractionConfig, "thrusters": ThrustersConfig,
+    "interaction": InteractionConfig, "thrusters": ThrustersConfig, "references": ReferencesConfig,
 }
 
 
@@ -517,6 +597,7 @@ class Scenario:
     wind: WindConfig
     interaction: InteractionConfig
     thrusters: ThrustersConfig
+    references: ReferencesConfig
     faults: tuple[dict[str, Any], ...]
     nodes: Mapping[str, NodeChoice]  # [nodes] and --node: node or role → the implementation chosen
 
@@ -792,6 +873,51 @@ def _thruster_faults(file: str, raw: Any) -> tuple[ThrusterFaultConfig, ...]:
     return tuple(sorted(out, key=lambda f: f.at_s))
 
 
+def _references(file: str, raw: Any) -> dict[str, Any]:
+    """``[[references.main]]``, ``[[references.supply]]`` and ``[[references.faults]]``, validated."""
+    if not isinstance(raw, dict):
+        raw = {}
+    out: dict[str, Any] = {}
+    names: dict[str, set[str]] = {}
+    for ship in ("main", "supply"):
+        items = raw.get(ship, [])
+        where = f"references.{ship}"
+        if not isinstance(items, list) or not all(isinstance(f, dict) for f in items):
+            raise ScenarioError(file, where, f"expected an array of tables [[{where}]]")
+        if len(items) > MAX_REFERENCES:
+            raise ScenarioError(file, where, f"{len(items)} references: at most {MAX_REFERENCES}")
+        refs = []
+        for i, item in enumerate(items):
+            t = _table(file, f"{where}[{i}]", item, REFERENCE_KEYS)
+            if t["name"] in names.setdefault(ship, set()):
+                raise ScenarioError(file, f"{where}[{i}].name", f"{t['name']!r} is named twice on the {ship} ship")
+            if t["kind"] == "range-bearing" and ship != "supply":
+                raise ScenarioError(file, f"{where}[{i}].kind", "a range-bearing reference measures the main "
+                                    "ship from the supply ship: under [[references.supply]] only")
+            names[ship].add(t["name"])
+            refs.append(_typed(ReferenceConfig, "references", t))
+        out[ship] = tuple(refs)
+    items = raw.get("faults", [])
+    if not isinstance(items, list) or not all(isinstance(f, dict) for f in items):
+        raise ScenarioError(file, "references.faults", "expected an array of tables [[references.faults]]")
+    if len(items) > MAX_REFERENCE_FAULTS:
+        raise ScenarioError(file, "references.faults", f"{len(items)} tables: at most {MAX_REFERENCE_FAULTS}")
+    faults = []
+    for i, item in enumerate(items):
+        where = f"references.faults[{i}]"
+        t = _table(file, where, item, REFERENCE_FAULT_KEYS)
+        if t["reference"] not in names.get(t["ship"], set()):
+            known = ", ".join(sorted(names.get(t["ship"], ()))) or "none"
+            raise ScenarioError(file, f"{where}.reference", f"{t['reference'][:40]!r} is not a reference of the "
+                                f"{t['ship']} ship (its references: {known})")
+        if t["kind"] in ("jump", "drift", "bias") and len(t["value"]) != 2:
+            raise ScenarioError(file, f"{where}.value", f"a {t['kind']} needs value = [x, y] "
+                                f"({'m/s' if t['kind'] == 'drift' else 'm'}, NED)")
+        faults.append(_typed(ReferenceFaultConfig, "references", t))
+    out["faults"] = tuple(sorted(faults, key=lambda f: f.at_s))
+    return out
+
+
 def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Scenario:
     """Read and validate a scenario: a shipped one by name (``paper``) or a file (see :data:`SCHEMA`).
 
@@ -819,7 +945,8 @@ def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) 
         if not name:
             continue
         sub = SUBTABLES.get(name, ())
-        extra = ("plan",) if name == "main" else ("faults",) if name == "thrusters" else sub
+        extra = ("plan",) if name == "main" else ("faults",) if name == "thrusters" else \
+            ("main", "supply", "faults") if name == "references" else sub
         checked[name] = _table(file, name, raw.get(name, {}), spec, extra)
     # per-ship sensor overrides
     sensors: dict[str, SensorSpec] = {}
@@ -862,9 +989,11 @@ def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ScenarioError(file, "rates.sensor_hz", "tick_hz must be a whole multiple of sensor_hz")
     typed: dict[str, Any] = {name: _typed(cls, name, checked[name]) for name, cls in TYPED.items()
-                             if name not in ("main", "thrusters")}
+                             if name not in ("main", "thrusters", "references")}
     typed["thrusters"] = _typed(ThrustersConfig, "thrusters", checked["thrusters"],
                                 faults=_thruster_faults(file, raw.get("thrusters", {}).get("faults", [])))
+    typed["references"] = _typed(ReferencesConfig, "references", checked["references"],
+                                 **_references(file, raw.get("references", {})))
     return Scenario(
         **{k: top[k] for k in top_spec}, path=file, text=text, **rates,
         main=_typed(MainShipConfig, "main", checked["main"], plan=tuple(plan)), **typed,

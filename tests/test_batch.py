@@ -24,7 +24,8 @@ FINAL = ("final_error_xy_m", "final_error_psi_deg", "final_observer_error_m")
 # the suite, on the command line), so the batch engine covers them all
 SUPPORTED = ("paper", "paper-noisy", "station-keeping", "transit", "turn", "approach", "breakaway", "faults")
 # the shipped scenarios it refuses, and why: the sea is not batched
-UNSUPPORTED = {"sea-state-4": "[waves]", "interaction-close": "[waves]"}  # the latter: sea-state-4's sea
+UNSUPPORTED = {"sea-state-4": "[waves]", "interaction-close": "[waves]",  # the latter: sea-state-4's sea
+               "thruster-failure": "[waves]", "reference-drift": "[references]"}
 
 
 def test_every_shipped_scenario_is_listed() -> None:

@@ -28,6 +28,9 @@ def test_every_key_a_node_publishes_has_one_producer_and_is_in_the_contract() ->
         "pose/supply": "plant-supply", "meas/main": "sensor-main", "meas/supply": "sensor-supply",
         "est": "observer", "cmd/supply": "controller", "mode": "controller", "cmd/main": "helm",
         "safety": "monitor", "clock/tick": "clock",
+        # for listeners, with [thrusters] / [references] on
+        "thrusters/main": "plant-main", "thrusters/supply": "plant-supply", "refs/main": "sensor-main",
+        "refs/supply": "sensor-supply",
     }
 
 

@@ -81,6 +81,8 @@ def unsupported(sc: Scenario) -> str | None:
         return "[interaction]: the ship-ship interaction (each plant reading the other's state) is not batched"
     if sc.thrusters.enabled:
         return "[thrusters]: thrust allocation is not batched"
+    if sc.references.main or sc.references.supply:
+        return "[references]: the position references' vote is not batched"
     if sc.controller.law != "sync":
         return f"controller.law = {sc.controller.law!r}: only law (6), 'sync', is batched"
     if sc.controller.observer_init not in ("zero", "first-fix", "fit"):

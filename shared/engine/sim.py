@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,9 +50,11 @@ class DirectDelivery:
         self.writer = writer
         self._puts: dict[str, Callable[[Any], None]] = {}  # per key: its MCAP writer, made on its first message
         if writer is None:
-            for n in self.nodes:  # nobody reads poses in one process unless they are logged
-                if hasattr(n, "publish_pose"):
+            for n in self.nodes:  # nobody reads poses (nor thruster or reference status) in one process
+                if hasattr(n, "publish_pose"):  # unless they are logged
                     n.publish_pose = False
+                if hasattr(n, "publish_status"):
+                    n.publish_status = False
 
     begin = None  # nothing to do at the start of a tick
 
@@ -301,6 +303,8 @@ class FaultedRun:
     wire: dict[str, int]                         # key -> messages that reached the bus (after the faults)
     final_separation_m: float = math.nan         # centre to centre at the end
     series: dict[str, list[Any]] | None = None   # keep_series: MetricsAccumulator.series (t, eta_m, eta_s, e…)
+    # [references]: per sensor service, each reference's (name, status, time isolated or None, reason) at the end
+    votes: dict[str, list[tuple[str, str, float | None, str]]] = field(default_factory=dict)
 
 
 def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, health: bool = True,
@@ -337,5 +341,9 @@ def run_faulted(sc: Any, faults: Sequence[Fault], *, seed: int | None = None, he
     alarms = {name: node.alarms for name, node in zip(d.names, d.nodes, strict=True)  # type: ignore[attr-defined]
               if name.startswith("plant-")}
     sm, ss = d.latest["state/main"].eta, d.latest["state/supply"].eta
+    votes = {name: [(ref.name, st.status, st.since, st.reason) for ref, st in zip(refs.refs, refs.voter.states,
+                                                                                  strict=True)]
+             for name, node in zip(d.names, d.nodes, strict=True)
+             if (refs := getattr(node, "refs", None)) is not None}
     return FaultedRun(r.metrics, modes, d.events, rejected, d.predicted, alarms, max_age[0], d.wire,
-                      math.hypot(ss[0] - sm[0], ss[1] - sm[1]), r.acc.series if keep_series else None)
+                      math.hypot(ss[0] - sm[0], ss[1] - sm[1]), r.acc.series if keep_series else None, votes)

@@ -64,7 +64,7 @@ from functools import lru_cache
 from typing import Any
 
 from shipsync.nodes.graph import producer_of
-from shipsync.wire.contract import POSE_KIND, ContractError, ModeKind, decode, finite, kind_for_suffix
+from shipsync.wire.contract import POSE_KIND, ContractError, ModeKind, RefStatusKind, decode, finite, kind_for_suffix
 
 REASONS: tuple[str, ...] = (
     "oversize", "undecodable", "non-finite", "source", "range", "future", "stale", "duplicate", "conflict",
@@ -190,7 +190,7 @@ class InputValidator:
         self._checks: dict[str, Callable[[str, Any], str | None]] = {
             "ShipState": self._state, "Measurement": self._meas, "Estimate": self._est,
             "Command": self._cmd, "Mode": self._mode, "Tick": self._tick, "Ack": self._ack,
-            "Safety": self._safety,
+            "Safety": self._safety, "RefStatus": self._refs, "ThrusterStatus": self._thruster,
         }
 
     @property
@@ -268,6 +268,27 @@ class InputValidator:
         for name in ("eta_main", "eta_supply"):
             if not _within(getattr(m, name), L.position_m, math.pi + 1e-9):
                 return f"{name} out of range (measured headings are wrapped)"
+        return None
+
+    def _refs(self, suffix: str, m: Any) -> str | None:
+        """A reference's vote: its ship's key, a known status, a fix on Earth, times of a run (−1: none)."""
+        L = self.lim
+        if m.ship != suffix.partition("/")[2]:
+            return f"ship {m.ship!r} on {suffix}"
+        if m.status not in tuple(RefStatusKind) or not 0 <= m.index < 1000 or not 0 <= m.active < 1000:
+            return f"status {m.status}, index {m.index} or active {m.active} out of range"
+        if not _within(m.fix, L.position_m, 0.0) or not -1.0 <= m.deviation_m <= L.position_m:
+            return "fix out of range"
+        if not -1.0 <= m.isolated_at_s <= L.stamp_s:
+            return "isolated_at_s out of range"
+        return None
+
+    def _thruster(self, suffix: str, m: Any) -> str | None:
+        L = self.lim
+        if m.ship != suffix.partition("/")[2]:
+            return f"ship {m.ship!r} on {suffix}"
+        if not (_within(m.demand, L.force, L.angle_rad) and _within(m.delivered, L.force, L.angle_rad)):
+            return "thrust out of range"
         return None
 
     def _tick(self, suffix: str, m: Any) -> str | None:

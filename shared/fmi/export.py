@@ -17,8 +17,8 @@ from xml.etree.ElementTree import Element, SubElement, indent, tostring
 
 from shipsync.config.scenario import Scenario, merged_table
 from shipsync.errors import UserError
-from shipsync.fmi.names import variables
-from shipsync.fmi.slave import CONFIG, SCENARIO, published
+from shipsync.fmi.names import published, variables
+from shipsync.fmi.slave import CONFIG, SCENARIO
 from shipsync.nodes.graph import NODES, PRODUCERS, STEPPED, nodes_named
 from shipsync.nodes.registry import build_node
 

@@ -63,6 +63,12 @@ class Variable:
     required: bool     # the message cannot be built without it (a field with no default, not FILLED)
 
 
+def published(node_outputs: tuple[str, ...]) -> tuple[str, ...]:
+    """The outputs an FMU carries: ``pose/{ship}`` is ``state/{ship}`` again, for viewers only, and
+    ``thrusters/{ship}`` and ``refs/{ship}`` are several messages a tick, for listeners only."""
+    return tuple(o for o in node_outputs if not o.startswith(("pose/", "thrusters/", "refs/")))
+
+
 def prefix(key: str) -> str:
     """``cmd/supply`` → ``cmd_supply``."""
     return key.replace("/", "_")

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from shipsync.errors import UserError
-from shipsync.fmi.names import Variable, build, gather, variables
+from shipsync.fmi.names import Variable, build, gather, published, variables
 from shipsync.nodes.registry import NodeContext
 from shipsync.wire.contract import pose_msg
 
@@ -116,9 +116,7 @@ class FmuNode:
                     raise FmuError(f"{self.name}: variable {fv.name!r} (for {v.name}) is {fv.causality}, not an input")
             self._in.append((key, pairs))
         self._out: list[tuple[str, list[tuple[Variable, Any]]]] = []
-        for key in self.outputs:
-            if key.startswith("pose/"):
-                continue
+        for key in published(self.outputs):
             pairs = []
             for v in variables(key):
                 fv = fmu_var(v)

@@ -25,7 +25,7 @@ from pythonfmu import Fmi2Causality, Fmi2Slave
 from pythonfmu.enums import Fmi2Initial, Fmi2Status, Fmi2Variability
 from pythonfmu.variables import Boolean, Integer, Real
 from shipsync.config.scenario import load_scenario
-from shipsync.fmi.names import UNITS, Variable, build, flatten, gather, variables
+from shipsync.fmi.names import UNITS, Variable, build, flatten, gather, published, variables
 from shipsync.nodes.graph import NODES
 from shipsync.nodes.registry import build_node
 
@@ -33,11 +33,6 @@ CONFIG = "shipsync_fmu.json"
 SCENARIO = "scenario.toml"
 _KINDS = {"Real": Real, "Integer": Integer, "Boolean": Boolean}
 _ZERO = {"Real": 0.0, "Integer": 0, "Boolean": False}
-
-
-def published(node_outputs: tuple[str, ...]) -> tuple[str, ...]:
-    """The outputs an FMU carries: ``pose/{ship}`` is ``state/{ship}`` again, for viewers only."""
-    return tuple(o for o in node_outputs if not o.startswith("pose/"))
 
 
 class NodeSlave(Fmi2Slave):

@@ -19,7 +19,7 @@ from typing import Any
 
 from shipsync.config.scenario import Scenario
 from shipsync.nodes.graph import NODES
-from shipsync.nodes.sea import interaction_for, thrusters_for, wave_loads, wind_for
+from shipsync.nodes.sea import interaction_for, references_for, thrusters_for, wave_loads, wind_for
 from shipsync.ship.control import Gains, full_state_law, sync_law, tracking_law
 from shipsync.ship.helm import Helm, Reference, plan_reference
 from shipsync.ship.observer import ObserverState, OwnShipObserver, SyncObserver
@@ -183,6 +183,9 @@ class PlantNode:
         self.seq += 1
         eta = p.eta
         st = ShipState(k * self.dt, self.service, self.seq, self.ship, eta, p.nu, p.tau, p.tau_env, origin, p.nu_dot)
+        if self.thrusters is not None and self.publish_pose:  # each thruster's demand and delivery, for listeners
+            return [(self.outputs[0], st), (self.outputs[1], PoseMsg(st.stamp, eta[0], eta[1], eta[2])),
+                    *((self.outputs[2], m) for m in self.thrusters.status(st.stamp, self.service, self.ship))]
         if self.publish_pose:  # pose_msg(st), built in line
             return [(self.outputs[0], st), (self.outputs[1], PoseMsg(st.stamp, eta[0], eta[1], eta[2]))]
         return [(self.outputs[0], st)]
@@ -197,6 +200,11 @@ class SensorNode:
         self.sensor = Sensor(sc.sensors[ship])
         self.sensor.reset(seed_for(seed, self.service))
         self.waves = wave_loads(sc) if sc.waves.motion else None  # first-order wave motion, on top of η
+        # redundant position references and their vote ([references]; None: the sensor's own position)
+        self.refs = references_for(sc, ship, seed)
+        if self.refs is not None and self.refs.relative:  # a range–bearing one needs the main ship's position
+            self.inputs = (*self.inputs, "state/main")
+        self.publish_status = True  # each reference's vote on refs/{ship}, for listeners
         self.seq = 0
         self.last_stamp = -math.inf
 
@@ -213,7 +221,30 @@ class SensorNode:
             wf = self.waves.eta_wf(st.stamp, eta[0], eta[1], eta[2])
             eta = (eta[0] + wf[0], eta[1] + wf[1], eta[2] + wf[2])
         y = self.sensor.measure(st.stamp, eta)
+        if self.refs is not None:
+            return self._voted(st.stamp, eta, y, inbox)
         return [(self.outputs[0], Measurement(st.stamp, self.service, self.seq, self.ship, y, time.time_ns()))]
+
+    def _voted(self, stamp: float, eta: Vec3, y: Vec3, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
+        """Every reference measures the antenna's position (η + η_wf), the vote gives the fix; the heading is
+        the sensor's (its gyro). With every reference isolated there is no fix: the observer predicts, the
+        controller degrades and the watchdog breaks away as on any loss of measurements."""
+        refs = self.refs
+        assert refs is not None
+        main = None
+        if refs.relative:
+            sm = inbox.get("state/main")
+            main = None if sm is None else (sm.eta[0], sm.eta[1])
+        v = refs.vote(stamp, eta[0], eta[1], eta[2], main)
+        out: list[tuple[str, Any]] = []
+        if v.position is None:
+            self.seq -= 1  # nothing published: no gap in the sequence
+        else:
+            out.append((self.outputs[0], Measurement(stamp, self.service, self.seq, self.ship,
+                                                     (v.position[0], v.position[1], y[2]), time.time_ns())))
+        if self.publish_status:
+            out.extend((self.outputs[1], m) for m in refs.status(stamp, self.service))
+        return out
 
 
 class ObserverNode:

@@ -6,8 +6,8 @@ input validation expects, the real-time chain order, the launcher's process list
 
 | node           | role       | reads                     | publishes                 | slot |
 |----------------|------------|---------------------------|---------------------------|------|
-| plant-{ship}   | plant      | cmd/{ship}, state/{other} | state/{ship}, pose/{ship} | 3    |
-| sensor-{ship}  | sensor     | state/{ship}              | meas/{ship}               | 0    |
+| plant-{ship}   | plant      | cmd/{ship}, state/{other} | state/{ship}, pose/{ship}, thrusters/{ship} | 3 |
+| sensor-{ship}  | sensor     | state/{ship}              | meas/{ship}, refs/{ship}  | 0    |
 | observer       | observer   | meas/main, meas/supply    | est                       | 1    |
 | controller     | controller | est, safety               | cmd/supply, mode          | 2    |
 | helm           | helm       | state/main                | cmd/main                  | 1    |
@@ -21,7 +21,10 @@ from them and the safety monitor's verdict on them, the plants for the commands)
 the control path: it reads the raw measurements, never the estimates, and the controller obeys its
 breakaway. A plant reads the other ship's state for the ship–ship interaction (``[interaction]``; it
 ignores it otherwise): of the same slot, never waited for within a period, so at tick k it has the other's
-state of tick k − 1, in real time as in lockstep and in one process. Every node also publishes
+state of tick k − 1, in real time as in lockstep and in one process. ``thrusters/{ship}`` (each thruster's
+demand and delivery, ``[thrusters]``) and ``refs/{ship}`` (each position reference's fix and vote,
+``[references]``; the supply ship's sensor then also reads ``state/main`` for a range–bearing reference, of
+the tick before as the plants do) are put only with those effects on, for the listeners. Every node also publishes
 ``health/{name}`` and, where it injects faults, ``faults/{name}``.
 
 The inputs listed are the built-in implementation's; an implementation chosen with ``--node`` declares its
@@ -62,11 +65,11 @@ def _per_ship() -> tuple[NodeSpec, ...]:
     for ship in SHIPS:
         other = next(s for s in SHIPS if s != ship)
         out.append(NodeSpec(f"plant-{ship}", "plant", "shipsync.services.plant", ("--ship", ship),
-                            (f"cmd/{ship}", f"state/{other}"), (f"state/{ship}", f"pose/{ship}"), slot=3,
-                            ship=ship))
+                            (f"cmd/{ship}", f"state/{other}"), (f"state/{ship}", f"pose/{ship}", f"thrusters/{ship}"),
+                            slot=3, ship=ship))
     for ship in SHIPS:
         out.append(NodeSpec(f"sensor-{ship}", "sensor", "shipsync.services.sensor", ("--ship", ship),
-                            (f"state/{ship}",), (f"meas/{ship}",), slot=0, ship=ship))
+                            (f"state/{ship}",), (f"meas/{ship}", f"refs/{ship}"), slot=0, ship=ship))
     return tuple(out)
 
 

@@ -5,6 +5,7 @@ Tolerances, stated: none. The sea is a pure function of (scenario, seed): digest
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -69,6 +70,28 @@ def digest(sc) -> str:  # type: ignore[no-untyped-def]
     ("[[thrusters.faults]]\nat_s = 1\nthruster = \"bow1\"\nkind = \"reduced\"\nvalue = 2\n",
      "thrusters.faults[0].value", "fraction"),
     ("[thrusters]\nfaults = 3\n", "thrusters.faults", "array of tables"),
+    ("[references]\nwindow = 1\n", "references.window", "≥ 2"),
+    ("[references]\nconfirm = 0\n", "references.confirm", "≥ 1"),
+    ("[references]\nsupply = 3\n", "references.supply", "array of tables"),
+    ("[[references.supply]]\nsigma_m = 0.3\n", "references.supply[0].name", "missing"),
+    ("[[references.supply]]\nname = \"a b\"\n", "references.supply[0].name", "letters, digits"),
+    ("[[references.supply]]\nname = \"a\"\nkind = \"lidar\"\n", "references.supply[0].kind", "'dgnss'"),
+    ("[[references.supply]]\nname = \"a\"\nsigma_m = -1\n", "references.supply[0].sigma_m", "≥ 0"),
+    ("[[references.supply]]\nname = \"a\"\n[[references.supply]]\nname = \"a\"\n", "references.supply[1].name",
+     "named twice"),
+    ("[[references.main]]\nname = \"l\"\nkind = \"range-bearing\"\n", "references.main[0].kind",
+     "[[references.supply]] only"),
+    ("[[references.supply]]\nname = \"a\"\nwhat = 1\n", "references.supply[0].what", "unknown key"),
+    ("[[references.supply]]\nname = \"a\"\n[[references.faults]]\nship = \"supply\"\nreference = \"b\"\n"
+     "kind = \"freeze\"\nat_s = 1\n", "references.faults[0].reference", "not a reference of the supply ship"),
+    ("[[references.supply]]\nname = \"a\"\n[[references.faults]]\nship = \"supply\"\nreference = \"a\"\n"
+     "kind = \"drift\"\nat_s = 1\n", "references.faults[0].value", "needs value = [x, y]"),
+    ("[[references.supply]]\nname = \"a\"\n[[references.faults]]\nship = \"supply\"\nreference = \"a\"\n"
+     "kind = \"melt\"\nat_s = 1\n", "references.faults[0].kind", "must be one of"),
+    ("[[references.supply]]\nname = \"a\"\n[[references.faults]]\nship = \"supply\"\nreference = \"a\"\n"
+     "kind = \"noise\"\nat_s = 1\nfactor = 0\n", "references.faults[0].factor", "> 0"),
+    ("[[references.faults]]\nship = \"both\"\nreference = \"a\"\nkind = \"freeze\"\nat_s = 1\n",
+     "references.faults[0].ship", "'main' or 'supply'"),
 ])
 def test_bad_sea_keys_are_one_line_errors(tmp_path: Path, body: str, where: str, why: str) -> None:
     p = _write(tmp_path, "bad", body)
@@ -83,8 +106,9 @@ def test_every_sea_effect_is_off_by_default_and_builds_nothing() -> None:
     sc = load_scenario(PAPER)
     assert sc.waves.hs_m == 0.0 and sc.wind.speed_m_s == 0.0
     assert not sc.interaction.enabled and not sc.thrusters.enabled and sc.thrusters.faults == ()
+    assert sc.references.main == sc.references.supply == sc.references.faults == ()
     for name, node in build_nodes(sc).items():
-        for attr in ("waves", "wind", "interaction", "thrusters"):
+        for attr in ("waves", "wind", "interaction", "thrusters", "refs"):
             assert getattr(node, attr, None) is None, (name, attr)
         assert not getattr(node, "sea", False), name
 
@@ -216,3 +240,196 @@ def test_lockstep_up_in_a_sea_equals_sim_bit_for_bit(tmp_path: Path, which: str)
     assert p.returncode == 0, p.stderr[-3000:]
     got = json.loads((out / "metrics.json").read_text())["state_digest"]
     assert got == digest(load_scenario(path).with_overrides(duration_s=60.0))
+
+
+# --------------------------------------------------------------------------------------------
+# redundant position references in front of the observer (reference-drift, [references])
+# --------------------------------------------------------------------------------------------
+
+def _voted_run(sc):  # type: ignore[no-untyped-def]
+    """The run in the engine, with the supply sensor's references and the true station error per tick."""
+    r = run_scenario(sc, None, mcap=False, keep_series=True)
+    sensor = r.delivery.nodes[list(r.delivery.names).index("sensor-supply")]
+    s, off = r.acc.series, sc.station_offset
+    err = [(t, math.hypot(*off.error(t, es, em)[:2])) for t, em, es in zip(s["t"], s["eta_m"], s["eta_s"], strict=True)]
+    return r, sensor.refs, err  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
+def test_a_drifting_dgnss_is_isolated_before_the_station_error_exceeds_2_m() -> None:
+    """reference-drift: dgnss2 of three drifts at 0.5 m/s from 300 s; the vote isolates it at the time the
+    thresholds give (references.drift_isolation_samples, ± 2 fixes of noise), when the true station error
+    is still within its fault-free size, and it never reaches 2 m; the other two are never blamed. Without
+    the vote (dgnss2 the one reference) the same drift takes the supply ship to the main ship."""
+    from shipsync.ship.references import drift_isolation_samples
+
+    sc = load_scenario("reference-drift").with_overrides(duration_s=360.0)
+    _r, refs, err = _voted_run(sc)
+    st = {ref.name: s for ref, s in zip(refs.refs, refs.voter.states, strict=True)}
+    assert st["dgnss1"].status == st["dgnss3"].status == "healthy" and st["dgnss1"].since is None
+    assert st["dgnss2"].status == "isolated" and st["dgnss2"].reason == "offset"
+    dt = 1.0 / sc.sensor_hz
+    n = drift_isolation_samples(0.5 * dt, refs.voter.threshold(1), refs.voter.W, refs.voter.confirm)
+    assert abs(st["dgnss2"].since - (300.0 + (n - 1) * dt)) <= 2 * dt + 1e-9
+    assert max(e for t, e in err if t <= st["dgnss2"].since) < 2.0
+    assert max(e for t, e in err if t >= 100.0) < 2.0
+    alone = _write_alone(sc)
+    m = run_scenario(alone, None, mcap=False).metrics
+    assert m["max_error_xy_m"] > 20.0  # the control check: the drift is dangerous when followed
+
+
+def _write_alone(sc):  # type: ignore[no-untyped-def]
+    refs = dataclasses.replace(sc.references, supply=tuple(r for r in sc.references.supply if r.name == "dgnss2"))
+    return dataclasses.replace(sc, references=refs)
+
+
+FAULT_BODIES = {  # one fault on one of the supply ship's references, from 20 s (a 5 m jump for 10 s, …)
+    "jump": ('reference = "dgnss1"\nkind = "jump"\nvalue = [5.0, 0.0]\nduration_s = 10.0\n', "step", 5.0),
+    "bias": ('reference = "dgnss3"\nkind = "bias"\nvalue = [0.0, -4.0]\n', "step", 4.0),
+    "drift": ('reference = "dgnss2"\nkind = "drift"\nvalue = [0.3, 0.4]\n', "drift", 0.5),
+    "noise": ('reference = "dgnss1"\nkind = "noise"\nfactor = 10.0\n', "noise", 10.0),
+    "freeze": ('reference = "dgnss2"\nkind = "freeze"\n', "freeze", 0.0),
+    "laser drift": ('reference = "laser"\nkind = "drift"\nvalue = [0.0, 0.5]\n', "drift", 0.5),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", sorted(FAULT_BODIES))
+def test_each_reference_fault_kind_is_isolated_within_the_stated_time(tmp_path: Path, case: str) -> None:
+    """Three DGNSS (σ 0.3 m) and a range–bearing laser (σ_ρ 0.1 m, σ_β 0.1°) on the supply ship at 10 Hz, one
+    fault from 20 s; the faulty one alone is isolated, within the time of references' module docstring:
+    a step J at sample ⌈W T_m/J⌉ + c − 1 (± 2 fixes: the thresholds are met by noisy means), a drift at
+    j* + c (± 4: with four references the median follows the drifting one part of the way until it is
+    the outermost), a freeze at n_freeze + c − 1 exactly, a tenfold noise within W + c fixes. The true
+    station error stays within 0.5 m of the fault-free run's."""
+    from shipsync.ship.references import drift_isolation_samples, step_isolation_samples
+
+    body, what, size = FAULT_BODIES[case]
+    laser = '[[references.supply]]\nname = "laser"\nkind = "range-bearing"\n'
+    p = _write(tmp_path, case.replace(" ", "-"), "[[references.faults]]\nship = \"supply\"\nat_s = 20.0\n" + body
+               + "".join(f'[[references.supply]]\nname = "dgnss{i}"\nsigma_m = 0.3\n' for i in (1, 2, 3)) + laser,
+               base=SCENARIOS / "reference-drift.toml")
+    sc = load_scenario(p).with_overrides(duration_s=40.0)
+    _r, refs, err = _voted_run(sc)
+    faulty = sc.references.faults[0].reference
+    v, dt = refs.voter, 1.0 / sc.sensor_hz
+    i = [ref.name for ref in refs.refs].index(faulty)
+    for ref, st in zip(refs.refs, v.states, strict=True):
+        assert (st.status == "isolated") == (ref.name == faulty), (ref.name, st)
+    got = round((v.states[i].since - 20.0) / dt) + 1  # the fix it was isolated at, the first after 20 s being 1
+    if what == "step":
+        want, slack = step_isolation_samples(size, v.threshold(i), v.W, v.confirm), 2
+    elif what == "drift":
+        want, slack = drift_isolation_samples(size * dt, v.threshold(i), v.W, v.confirm), 4
+    elif what == "freeze":
+        want, slack = v.n_freeze + v.confirm - 1, 0
+    else:
+        want, slack = v.W + v.confirm, v.W + v.confirm  # within W + c
+        assert got <= want
+    assert abs(got - want) <= slack, (got, want)
+    free = load_scenario(p, {"references.k": 6.0}).with_overrides(duration_s=40.0)
+    free = dataclasses.replace(free, references=dataclasses.replace(free.references, faults=()))
+    _r, _refs, err0 = _voted_run(free)
+    assert max(abs(a[1] - b[1]) for a, b in zip(err, err0, strict=True)) < 0.5
+
+
+@pytest.mark.slow
+def test_no_reference_is_blamed_in_a_fault_free_run() -> None:
+    sc = load_scenario("reference-drift").with_overrides(duration_s=290.0)
+    _r, refs, _err = _voted_run(sc)
+    assert all(s.status != "isolated" for s in refs.voter.states)
+
+
+def test_the_vote_feeds_the_observer_and_says_so_on_the_bus() -> None:
+    """meas/supply is the voted fix (the median of the three fixes, the sensor's heading); refs/supply carries
+    one RefStatus per reference and fix; without [references] nothing changes on meas/supply's path."""
+    sc = load_scenario("reference-drift").with_overrides(duration_s=3.0)
+    nodes = build_nodes(sc)
+    sensor = nodes["sensor-supply"]
+    assert sensor.refs is not None and nodes["sensor-main"].refs is None  # type: ignore[attr-defined]
+    assert sensor.inputs == ("state/supply",)  # no range–bearing: it does not read the main ship
+    inbox: dict = {}
+    seen: list = []
+    for k in range(sc.steps + 1):
+        outs = [m for n in nodes.values() for m in n.step(k, inbox)]
+        seen += [m for key, m in outs if key == "refs/supply"]
+        inbox.update(outs)
+    fixes = sensor.refs.fixes  # type: ignore[attr-defined]
+    meas = inbox["meas/supply"]
+    assert meas.eta[0] == sorted(f[0] for f in fixes)[1] and meas.eta[1] == sorted(f[1] for f in fixes)[1]
+    assert [m.name for m in seen[-3:]] == ["dgnss1", "dgnss2", "dgnss3"] and seen[-1].stamp == meas.stamp
+    assert all(m.status == 0 and m.isolated_at_s == -1.0 and m.active == 3 for m in seen)
+    assert len(seen) == 3 * sc.steps and [m.seq for m in seen] == list(range(1, len(seen) + 1))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize(("name", "duration"), [("reference-drift", 310.0), ("thruster-failure", 460.0)])
+def test_lockstep_up_equals_sim_through_a_reference_or_thruster_fault(tmp_path: Path, name: str,
+                                                                       duration: float) -> None:
+    """``shipsync up --clock lockstep`` past the fault (dgnss2 isolated at ≈ 304 s; bow1 lost at 450 s), the
+    logger on: the same digest as ``sim``, and the MCAP (read with the mcap library's own protobuf decoder)
+    holds every reference's vote and every thruster's status as the one-process run put them."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out = tmp_path / "up"
+    p = subprocess.run([sys.executable, "-m", "shipsync", "up", name, "--clock", "lockstep", "--duration",
+                        f"{duration:g}", "--viewer", "none", "--insecure", "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, timeout=380)
+    assert p.returncode == 0, p.stderr[-3000:]
+    sc = load_scenario(name).with_overrides(duration_s=duration)
+    (tmp_path / "sim").mkdir()
+    ref = run_scenario(sc, tmp_path / "sim")
+    assert json.loads((out / "metrics.json").read_text())["state_digest"] == ref.metrics["state_digest"]
+
+    def read(path: Path) -> dict[str, list[tuple[float, str, int, str]]]:
+        got: dict[str, list[tuple[float, str, int, str]]] = {}
+        with open(path, "rb") as f:
+            for _s, ch, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+                key = ch.topic.split("/", 2)[2]
+                if key.startswith(("refs/", "thrusters/")):
+                    got.setdefault(key, []).append((msg.stamp, msg.name, getattr(msg, "status", 0),
+                                                    getattr(msg, "fault", "")))
+        return got
+
+    real, sim = read(out / "run.mcap"), read(tmp_path / "sim" / "run.mcap")
+    assert real == sim and real
+    if name == "reference-drift":
+        iso = [(t, n) for t, n, s, _ in real["refs/supply"] if s == 2]
+        assert iso and {n for _, n in iso} == {"dgnss2"} and 303.0 < iso[0][0] < 305.0
+    else:
+        lost = [t for t, n, _, f in real["thrusters/supply"] if n == "bow1" and f == "lost"]
+        assert lost and lost[0] == pytest.approx(450.0, abs=0.15)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+def test_real_time_the_vote_isolates_the_drifting_reference(tmp_path: Path) -> None:
+    """Real time (``--speed 5``): the drift from 20 s is isolated at the time the one-process run isolates
+    it (the vote sees the same fixes of the same states: a real-time run differs only where a message is
+    late, which the sensor, one fix per state, does not see); no breakaway, the ships stay apart."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    p = _write(tmp_path, "rt-drift", '[[references.faults]]\nship = "supply"\nreference = "dgnss2"\n'
+               'kind = "drift"\nat_s = 20.0\nvalue = [0.0, 0.5]\n'
+               + "".join(f'[[references.supply]]\nname = "dgnss{i}"\nsigma_m = 0.3\n' for i in (1, 2, 3)),
+               base=SCENARIOS / "reference-drift.toml")
+    out = tmp_path / "rt"
+    r = subprocess.run([sys.executable, "-m", "shipsync", "up", str(p), "--duration", "40", "--speed", "5",
+                        "--viewer", "none", "--allow-overruns", "--alive-timeout", "120", "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    sc = load_scenario(p).with_overrides(duration_s=40.0)
+    _r, refs, _err = _voted_run(sc)
+    want = refs.voter.states[1].since
+    iso = []
+    with open(out / "run.mcap", "rb") as f:
+        for _s, ch, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            if ch.topic.endswith("/refs/supply") and msg.status == 2:
+                iso.append((msg.name, msg.isolated_at_s))
+    assert iso and {n for n, _ in iso} == {"dgnss2"}
+    assert iso[0][1] == pytest.approx(want, abs=0.35)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["min_separation_m"] > 40.0 and m["breakaway_ordered_at_s"] is None

@@ -132,3 +132,35 @@ def test_importing_the_viewer_does_not_import_rerun() -> None:
             "sys.exit('rerun' in sys.modules or 'zenoh' in sys.modules)")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, cwd=REPO)
     assert p.returncode == 0, p.stderr
+
+
+@pytest.mark.slow
+def test_view_shows_each_thruster_and_each_reference_with_its_vote(rerun_verify: Any, rrd_summary: Any,
+                                                                   mcap_messages: Any, sim_recording: Any,
+                                                                   tmp_path: Path) -> None:
+    """A sea recording (three DGNSS voted, one drifting from 2 s; thrusters, bow1 lost at 5 s) into a real
+    .rrd, read back with Rerun's chunk reader: a row per thruster message for demand and delivery, a fix per
+    reference message, and the drifting reference's status changes (healthy → … → isolated) as states."""
+    scen = tmp_path / "sea.toml"
+    scen.write_text('base = "reference-drift"\nname = "sea-view"\n[thrusters]\nenabled = true\n'
+                    '[[thrusters.faults]]\nat_s = 5.0\nthruster = "bow1"\nkind = "lost"\n'
+                    '[[references.faults]]\nship = "supply"\nreference = "dgnss2"\nkind = "drift"\nat_s = 2.0\n'
+                    'value = [0.0, 1.0]\n', encoding="utf-8")
+    rec = sim_recording(tmp_path / "run", duration=10.0, scenario=scen)
+    out = tmp_path / "sea.rrd"
+    p = _view(str(rec), "--save", str(out))
+    assert p.returncode == 0, p.stderr
+    assert rerun_verify(out).returncode == 0
+    counts, _ = mcap_messages(rec)
+    s = rrd_summary(out, columns_of=("/references/supply/dgnss2/status",))
+    per_thruster = counts["thrusters/supply"] // 4
+    assert per_thruster == counts["state/supply"]
+    for name in ("bow1", "bow2", "az_port", "az_stbd"):
+        assert s.rows[f"/thrusters/supply/{name}/demand"] == s.rows[f"/thrusters/supply/{name}/delivered"] \
+            == per_thruster
+    assert sum(s.rows[f"/world/supply/references/dgnss{i}"] for i in (1, 2, 3)) == counts["refs/supply"]
+    states = [v for v in s.columns["/references/supply/dgnss2/status"].get(
+        next(k for k in s.columns["/references/supply/dgnss2/status"] if k.endswith("state")), []) if v]
+    flat = [x[0] if isinstance(x, list) else x for x in states]
+    assert flat[0] == "healthy" and flat[-1] == "isolated"
+    assert s.rows["/references/supply/dgnss1/status"] == 1  # healthy throughout: one state

@@ -4,7 +4,8 @@ Left: the map (earth-fixed, both hulls to scale with trails, the station, measur
 main ship as a ghost) above an alongside view in the main ship's own frame, where "on station" reads
 as the supply outline covering the station outline. Right, at a glance: synchronization error,
 observer errors, estimated against true main ship motion, commanded against saturated thrust, bus
-health, and the mode timeline with the event log (faults, mode changes).
+health, and the mode timeline with the event log (faults, mode changes). Beside the thrust, the sea's tabs
+(:func:`sea_tabs`): thrusters, position references and their vote, environment forces.
 """
 
 from __future__ import annotations
@@ -20,6 +21,21 @@ ALONGSIDE_TRAIL_S = 120.0
 # main ship frame (x forward, y starboard): room for the approach from astern and a breakaway
 ALONGSIDE_X = (-220.0, 160.0)
 ALONGSIDE_Y = (-90.0, 190.0)
+
+
+def sea_tabs(ts: Any, time_view: Any) -> tuple[Any, ...]:
+    """The sea's tabs (docs/SEA.md): each thruster's demand against delivery, each position reference's
+    distance from the vote and its status, and the environment's forces on both ships."""
+    import rerun.blueprint as rrb
+
+    return (
+        ts("Supply thrusters: demand vs delivered", "/thrusters/supply"),
+        ts("References: distance from the voted fix [m]", "/references",
+           ["/references/*/*/deviation"]),
+        rrb.StateTimelineView(name="References: vote status", origin="/references",
+                              contents=["/references/*/*/status"], time_view=time_view),
+        ts("Environment forces τ_env", "/environment"),
+    )
 
 
 def build_blueprint() -> Any:
@@ -68,6 +84,7 @@ def build_blueprint() -> Any:
     thrust = rrb.Tabs(
         ts("Supply thrust: commanded vs saturated", "/thrust/supply"),
         ts("Main thrust: commanded vs saturated", "/thrust/main"),
+        *sea_tabs(ts, whole_run),
     )
     events = rrb.Vertical(
         rrb.StateTimelineView(name="Mode", origin="/events/mode", time_view=whole_run),

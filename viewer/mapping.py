@@ -19,6 +19,10 @@ Entity tree (every time on the ``sim_time`` timeline, from message stamps)::
     /observer/errors/{e,eta_s,eta_m}  ẽ = e − ê, η_s − η̂_s, station − η̂_m
     /observer/{velocity,acceleration}/{estimated,true}   η̂̇_m, η̂̈_m against the true station's
     /thrust/{ship}/{commanded,saturated}                  body-frame thrust, kN and kN·m
+    /thrusters/{ship}/{name}/{demand,delivered}           each thruster: F_x, F_y [kN], angle [deg] ([thrusters])
+    /environment/{ship}/tau_env       the environment's body force the plant applied (kN, kN·m; when not zero)
+    /world/{ship}/references/{name}   Points2D: each position reference's fix, coloured by its vote status
+    /references/{ship}/{name}/deviation   its distance from the voted fix [m]; …/status StateChange
 
 Every time series entity above holds three series, one row of three scalars per stamp: x [m], y [m],
 ψ [deg] (thrust: surge, sway [kN], yaw [kN·m]); :func:`statics` names and colours them.
@@ -42,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from shipsync.wire.contract import SHIPS, ModeKind
+from shipsync.wire.contract import SHIPS, ModeKind, RefStatusKind
 
 # Hull: the paper's vessel is 76.2 m long; the model data give no beam, 18.8 m is a typical
 # beam for a supply vessel of that length (display only).
@@ -297,6 +301,7 @@ class Mapper:
         self._diff = _Diff()
         self._gaps: dict[str, _Gaps] = {}
         self._mode: int | None = None
+        self.ref_status: dict[tuple[str, str], str] = {}  # (ship, reference) → its last status
         self.ignored = 0
 
     # ---------------------------------------------------------------- statics
@@ -318,7 +323,7 @@ class Mapper:
             return []
         ignored = self.ignored
         out: list[Rows] = handler(self, suffix, msgs)
-        if self.ignored == ignored and head in ("state", "meas", "est", "cmd", "mode", "faults"):
+        if self.ignored == ignored and head in ("state", "meas", "est", "cmd", "mode", "faults", "refs"):
             out += self._seq_gaps(suffix, msgs)
         return out
 
@@ -337,6 +342,7 @@ class Mapper:
         out = [
             _pose_rows(f"/world/{ship}/hull", t, eta),
             Rows(f"/world/{ship}/trail", "Points2D", t, {"positions": eta[:, :2]}),
+            *_environment_rows(ship, t, msgs),
         ]
         if self.station is None:
             return out
@@ -441,9 +447,101 @@ class Mapper:
                 for m in HEALTH_METRICS]
 
 
+# --------------------------------------------------------------------------------------------
+# the sea (docs/SEA.md): environment forces, thrusters, position references and their vote
+# --------------------------------------------------------------------------------------------
+
+REF_STATUS_NAMES = {int(k): k.name.lower() for k in RefStatusKind}
+REF_STATUS_COLORS = {"healthy": (60, 190, 90), "suspect": (240, 180, 40), "isolated": (230, 60, 60)}
+
+
+def _environment_rows(ship: str, t: np.ndarray, msgs: Sequence[Any]) -> list[Rows]:
+    """τ_env as the plant applied it (bias, wave drift, wind, interaction), only when there is one."""
+    tau = _vec(msgs, "tau_env")
+    if not tau.any():
+        return []
+    return _scalar_rows(f"/environment/{ship}/tau_env", t, tau / 1e3)
+
+
+def _thruster_rows(mapper: Mapper, suffix: str, msgs: Sequence[Any]) -> list[Rows]:
+    """Each thruster's demand and delivery: F_x, F_y [kN] and the azimuth angle [deg]."""
+    ship = suffix.split("/", 1)[1] if "/" in suffix else ""
+    if ship not in SHIPS:
+        mapper.ignored += len(msgs)
+        return []
+    out: list[Rows] = []
+    for name in dict.fromkeys(m.name for m in msgs):
+        mine = [m for m in msgs if m.name == name]
+        t = _col(mine, "stamp")
+        for what in ("demand", "delivered"):
+            v = _vec(mine, what)
+            v[:, :2] /= 1e3
+            out += _scalar_rows(f"/thrusters/{ship}/{_path_part(name)}/{what}", t, _deg_last(v))
+    return out
+
+
+def _reference_rows(mapper: Mapper, suffix: str, msgs: Sequence[Any]) -> list[Rows]:
+    """Each reference's fix on the map (coloured by its status), its distance from the voted fix, and its
+    status as a state timeline, with a log line when it changes."""
+    ship = suffix.split("/", 1)[1] if "/" in suffix else ""
+    if ship not in SHIPS:
+        mapper.ignored += len(msgs)
+        return []
+    out: list[Rows] = []
+    last = mapper.ref_status
+    for name in dict.fromkeys(m.name for m in msgs):
+        mine = [m for m in msgs if m.name == name]
+        part = _path_part(name)
+        t = _col(mine, "stamp")
+        names = [REF_STATUS_NAMES.get(int(m.status), f"status {m.status}") for m in mine]
+        out.append(Rows(f"/world/{ship}/references/{part}", "Points2D", t,
+                        {"positions": _vec(mine, "fix")[:, :2],
+                         "colors": np.array([REF_STATUS_COLORS.get(n, (128, 128, 128)) for n in names],
+                                            dtype=np.uint8)}))
+        dev = _col(mine, "deviation_m")
+        keep = dev >= 0.0
+        if keep.any():
+            out.append(Rows(f"/references/{ship}/{part}/deviation", "Scalars", t[keep], {"scalars": dev[keep]}))
+        tc, states, texts, levels = [], [], [], []
+        for m, n in zip(mine, names, strict=True):
+            key = (ship, name)
+            if last.get(key) == n:
+                continue
+            last[key] = n
+            tc.append(m.stamp)
+            states.append(n)
+            texts.append(f"reference {ship}/{name}: {n}" + (f" ({m.reason})" if m.reason else ""))
+            levels.append({"healthy": "INFO", "suspect": "WARN"}.get(n, "ERROR"))
+        if tc:
+            ta = np.array(tc, dtype=np.float64)
+            out.append(Rows(f"/references/{ship}/{part}/status", "StateChange", ta, {"state": states}))
+            out.append(Rows("/events/log", "TextLog", ta, {"text": texts, "level": levels}))
+    return out
+
+
+def sea_statics() -> list[Static]:
+    """Names and colours of the thruster series (the paper vessel's set) and the reference states."""
+    from shipsync.ship.thrusters import paper_thrusters
+
+    out: list[Static] = []
+    for spec in paper_thrusters():
+        for what, lighten, width in (("demand", 0.55, 1.0), ("delivered", 0.0, 2.0)):
+            out.append(Static(f"/thrusters/supply/{spec.name}/{what}", "SeriesLines",
+                              {"colors": [_lighter(AXIS_COLORS[a], lighten) for a in AXES],
+                               "names": [f"{spec.name} F_x {what} [kN]", f"{spec.name} F_y {what} [kN]",
+                                         f"{spec.name} angle {what} [deg]"], "widths": [width] * 3}))
+    for ship in SHIPS:
+        out.append(Static(f"/environment/{ship}/tau_env", "SeriesLines",
+                          {"colors": [AXIS_COLORS[a] for a in AXES], "widths": [1.5] * 3,
+                           "names": [f"{ship} τ_env {a} [{u}]" for a, u in
+                                     zip(THRUST_AXES, ("kN", "kN", "kN·m"), strict=True)]}))
+    return out
+
+
 _HANDLERS = {
     "state": Mapper._state, "meas": Mapper._meas, "est": Mapper._est, "cmd": Mapper._cmd,
     "mode": Mapper._mode_msgs, "faults": Mapper._faults, "health": Mapper._health,
+    "thrusters": _thruster_rows, "refs": _reference_rows,
 }
 # keys the viewer decodes; the rest (poses duplicate states, lockstep ticks/acks) are skipped unread
 WANTED_HEADS = frozenset(_HANDLERS)
@@ -509,4 +607,4 @@ def statics() -> list[Static]:
     out.append(Static("/events/mode", "StateConfiguration",
                       {"values": list(MODE_COLORS), "labels": list(MODE_COLORS),
                        "colors": list(MODE_COLORS.values())}))
-    return out
+    return out + sea_statics()

@@ -1,7 +1,10 @@
 """The fault-injection table of ``docs/FAULTS.md``: every fault case, its measured effect, its command.
 
 Each case is a set of ``--fault`` strings (and ``--kill`` crashes) on ``shared/scenarios/faults.toml`` (45 s:
-both ships under way at 2 m/s, 50 m abeam, a 10° turn at 20 s; faults from 10 s to 40 s). Rows are
+both ships under way at 2 m/s, 50 m abeam, a 10° turn at 20 s; faults from 10 s to 40 s), or a scenario of
+``benchmarks/faults/`` on that base: a thruster fault on the supply ship's thrusters, or a position
+reference fault in front of the observer (three DGNSS and a laser voted, docs/SEA.md), from 15 s; those
+rows are measured against their own fault-free twin (``thrusters.toml``, ``references.toml``). Rows are
 measured with :func:`shipsync.engine.sim.run_faulted`, the lockstep loop in one process with the fault layer
 and the validation in it; ``--real`` also runs the suite's cases as real processes
 (``shipsync up --clock lockstep``) and checks that each gives the very same trajectory (state digest).
@@ -35,9 +38,12 @@ DURATION_S = 45.0
 WINDOW = "start_s=10,end_s=40"
 LINKS: dict[str, str] = {"sensor → observer": "meas/*", "observer → controller": "est",
                          "controller → plant": "cmd/supply"}
+CASE_SCENARIOS = ROOT / "benchmarks" / "faults"
 SAFETY_SEPARATION_M = 35.0   # centre to centre; see docs/FAULTS.md, "Envelopes"
 NETWORK_ALLOWANCE_M = 3.0    # sync error allowed above the fault-free run's, network faults
 RESTART_ALLOWANCE_M = 1.0    # … a crashed and restarted service (lockstep loses no sim time)
+THRUSTER_ALLOWANCE_M = 3.0   # … a thruster lost, stuck or reduced (against the run on thrusters)
+REFERENCE_ALLOWANCE_M = 0.5  # … a faulty position reference, isolated by the vote (against the voted run)
 
 
 @dataclass(frozen=True)
@@ -49,6 +55,12 @@ class Case:
     allowance_m: float = NETWORK_ALLOWANCE_M
     suite: bool = True                    # part of the real-process suite (tests/test_fault_suite.py)
     note: str = ""
+    scenario: str = ""                    # a file of benchmarks/faults/ (default: shared/scenarios/faults.toml)
+    baseline: str = "no faults"           # the case whose run the error envelope is measured against
+    isolates: str = ""                    # SHIP/REFERENCE the vote must isolate (and no other)
+
+    def path(self) -> Path:
+        return CASE_SCENARIOS / self.scenario if self.scenario else SCENARIO
 
     def restarts(self) -> dict[str, float]:
         return {k.split("@")[0]: float(k.split("@")[1]) for k in self.kills}
@@ -57,7 +69,8 @@ class Case:
         slug = "".join(c if c.isalnum() else "-" for c in self.name.lower()).strip("-")
         while "--" in slug:
             slug = slug.replace("--", "-")
-        parts = ["shipsync up faults --clock lockstep", f"--duration {DURATION_S:g}"]
+        where = f"benchmarks/faults/{self.scenario}" if self.scenario else "faults"
+        parts = [f"shipsync up {where} --clock lockstep", f"--duration {DURATION_S:g}"]
         parts += [f"--fault {f}" for f in self.faults]
         parts += [f"--kill {k}" for k in self.kills]
         if self.kills:
@@ -110,11 +123,28 @@ CASES: list[Case] = [
     Case("estimate outage 3 s", ("outage,key=est,start_s=20,end_s=23",), suite=False),
     Case("command outage 8 s", ("outage,key=cmd/supply,start_s=20,end_s=28",), suite=False,
          note="the plant holds 1 s, then ramps to zero"),
+    # the sea (docs/SEA.md): thrusters and position references, against their own fault-free twin
+    Case("on thrusters, no faults", scenario="thrusters.toml", suite=False, note="the thruster rows' reference"),
+    Case("bow tunnel thruster lost at 15 s", scenario="thruster-lost.toml", baseline="on thrusters, no faults",
+         allowance_m=THRUSTER_ALLOWANCE_M),
+    Case("port azimuth stuck at 200 kN from 15 s", scenario="thruster-stuck.toml",
+         baseline="on thrusters, no faults", allowance_m=THRUSTER_ALLOWANCE_M),
+    Case("starboard azimuth reduced to 30 % from 15 s", scenario="thruster-reduced.toml",
+         baseline="on thrusters, no faults", allowance_m=THRUSTER_ALLOWANCE_M),
+    Case("3 DGNSS + laser voted, no faults", scenario="references.toml", suite=False,
+         note="the reference rows' reference"),
+    *[Case(f"reference {what}", scenario=f"reference-{kind}.toml", baseline="3 DGNSS + laser voted, no faults",
+           allowance_m=REFERENCE_ALLOWANCE_M, isolates=f"supply/{ref}")
+      for kind, ref, what in (("jump", "dgnss1", "dgnss1 jumps 8 m for 10 s"),
+                              ("drift", "dgnss2", "dgnss2 drifts 0.5 m/s"),
+                              ("bias", "laser", "laser steps 5 m towards the main ship"),
+                              ("noise", "dgnss3", "dgnss3 noise ×10"),
+                              ("freeze", "dgnss1", "dgnss1 freezes"))],
 ]
 
 
-def scenario() -> Scenario:
-    return load_scenario(SCENARIO).with_overrides(duration_s=DURATION_S)
+def scenario(case: Case | None = None) -> Scenario:
+    return load_scenario(case.path() if case else SCENARIO).with_overrides(duration_s=DURATION_S)
 
 
 # --------------------------------------------------------------------------------------------
@@ -162,8 +192,8 @@ def errors(sc: Scenario, t: list[float], eta_m: list[Any], eta_s: list[Any], unt
 
 
 def measure(case: Case, sc: Scenario | None = None) -> Row:
-    """One row, in process."""
-    sc = sc or scenario()
+    """One row, in process (``sc``: the case's scenario, if already loaded)."""
+    sc = sc if sc is not None and not case.scenario else scenario(case)
     run = run_faulted(sc, [parse_fault(f) for f in case.faults], restarts=case.restarts(), keep_series=True)
     assert run.series is not None
     modes = [(t, m) for t, m, _ in run.modes]
@@ -176,7 +206,9 @@ def measure(case: Case, sc: Scenario | None = None) -> Row:
                run.metrics["state_digest"],
                {"predicted_ticks": run.predicted_ticks, "plant_alarms": run.alarms["plant-supply"],
                 "max_info_age_s": run.max_info_age_s, "wire": run.wire,
-                "rejected_by_reason": _merge(run.rejected)})
+                "rejected_by_reason": _merge(run.rejected),
+                "isolated": {f"{svc.removeprefix('sensor-')}/{n}": (t, why) for svc, v in run.votes.items()
+                             for n, status, t, why in v if status == "isolated"}})
 
 
 def _merge(per_service: dict[str, dict[str, int]]) -> dict[str, int]:
@@ -189,7 +221,7 @@ def _merge(per_service: dict[str, dict[str, int]]) -> dict[str, int]:
 
 def run_real(case: Case, out: Path, *, timeout_s: float = 240.0) -> tuple[int, str]:
     """``shipsync up --clock lockstep`` with the case's faults: (exit code, its output)."""
-    cmd = [sys.executable, "-m", "shipsync", "up", str(SCENARIO), "--clock", "lockstep", "--viewer", "none",
+    cmd = [sys.executable, "-m", "shipsync", "up", str(case.path()), "--clock", "lockstep", "--viewer", "none",
            "--out", str(out), *case.argv()]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             process_group=0)
@@ -217,6 +249,7 @@ def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
     states: dict[str, dict[int, tuple[float, float, float]]] = {"main": {}, "supply": {}}
     modes: list[tuple[float, int, str]] = []
     faults: dict[str, int] = {}
+    isolated: dict[str, float] = {}  # SHIP/REFERENCE → when the vote isolated it
     undecodable = 0
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
@@ -238,7 +271,7 @@ def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
             dec = decoders.get(channel.id)
             if dec is None:
                 dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
-            if not (suffix.startswith(("state/", "faults/")) or suffix == "mode"):
+            if not (suffix.startswith(("state/", "faults/", "refs/")) or suffix == "mode"):
                 continue
             try:
                 msg = dec(message.data)
@@ -247,13 +280,16 @@ def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
                 continue
             if suffix.startswith("state/"):
                 states[msg.ship][round(msg.stamp / dt)] = (msg.eta.x, msg.eta.y, msg.eta.yaw)
+            elif suffix.startswith("refs/"):
+                if msg.status == 2:  # RefStatusKind.ISOLATED
+                    isolated.setdefault(f"{msg.ship}/{msg.name}", msg.isolated_at_s)
             elif suffix == "mode":
                 if not modes or modes[-1][1] != msg.mode:
                     modes.append((msg.stamp, msg.mode, msg.reason))
             else:
                 faults[msg.kind] = faults.get(msg.kind, 0) + 1
     return {"counts": counts, "received": received, "states": states, "modes": modes, "faults": faults,
-            "undecodable": undecodable, "messages": sum(counts.values())}
+            "undecodable": undecodable, "messages": sum(counts.values()), "isolated": isolated}
 
 
 def row_from_real(case: Case, sc: Scenario, out: Path) -> Row:
@@ -290,6 +326,9 @@ def render(rows: list[Row], real: dict[str, Row] | None = None) -> str:
         where = " (real processes: same digest)" if real and r.case.name in real and \
             real[r.case.name].digest == r.digest else ""
         note = f" — {r.case.note}" if r.case.note else ""
+        iso = r.extra.get("isolated") or {}
+        if iso:
+            note += " — isolated: " + ", ".join(f"{k} at {t:.1f} s ({why})" for k, (t, why) in sorted(iso.items()))
         err = f"{r.max_error_m:.2f}" + (" (to breakaway)" if r.breakaway_s is not None else "")
         lines.append(f"| {r.case.name}{note}{where} | {injected} | {err} | {r.rms_error_m:.2f} | "
                      f"{r.min_separation_m:.1f} | {r.mode_text()} | {r.rejected} | `{r.case.command()}` |")
@@ -311,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     sc = scenario()
     t0 = time.perf_counter()
-    rows = [measure(c, sc) for c in CASES]
+    rows = [measure(c, sc) for c in CASES]  # a case with a scenario of its own loads it
     in_process_s = time.perf_counter() - t0
     real: dict[str, Row] = {}
     real_s: dict[str, float] = {}
@@ -326,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
             if code != 0:
                 print(text[-2000:], file=sys.stderr)
                 raise SystemExit(f"{c.name}: shipsync up exited {code}")
-            real[c.name] = row_from_real(c, sc, out)
+            real[c.name] = row_from_real(c, scenario(c), out)
             print(f"{c.name}: {real_s[c.name]:.1f} s, digest "
                   f"{'same' if real[c.name].digest == rows[CASES.index(c)].digest else 'DIFFERENT'}",
                   file=sys.stderr)

@@ -1,10 +1,13 @@
 """The fault-injection suite over real processes: ``shipsync up --clock lockstep`` with faults on every
-link, bursts, sensor outages, duplicates and reorders, corrupt bytes, and a crash and restart of the
-observer and of the controller (the cases of benchmarks/fault_table.py, the rows of docs/FAULTS.md).
+link, bursts, sensor outages, duplicates and reorders, corrupt bytes, a crash and restart of the observer
+and of the controller, and the sea's thruster faults (lost, stuck, reduced) and position reference faults
+(jump, drift, bias, noise, freeze) in front of the observer (the cases of benchmarks/fault_table.py, the rows
+of docs/FAULTS.md).
 
 Per case: no service dies (a crashed one is restarted); the run is exactly the one-process faulted run
 (same state digest: lockstep delays are sim time); the synchronization error stays within the fault-free
-run's plus the case's allowance; the ships never come closer than the safety separation; breakaway is
+run's (the case's own fault-free twin for the sea's rows) plus the case's allowance; the ships never come
+closer than the safety separation; a faulty reference is isolated by the vote, and no other; breakaway is
 ordered when, and only when, the case must cause it; the MCAP holds every message the logger received,
 every message put on the bus, and every injected fault. Envelopes: docs/FAULTS.md, "Envelopes".
 """
@@ -21,18 +24,22 @@ from benchmarks.fault_table import CASES, SAFETY_SEPARATION_M, Case, Row, measur
 pytestmark = pytest.mark.slow
 
 SUITE = [c for c in CASES if c.suite]
-DATA_KEYS = ("state/", "pose/", "meas/", "est", "cmd/", "mode", "faults/")
+DATA_KEYS = ("state/", "pose/", "meas/", "est", "cmd/", "mode", "faults/", "refs/", "thrusters/")
+BASELINES: dict[str, Row] = {}
 
 
-@pytest.fixture(scope="module")
-def baseline() -> Row:
-    return measure(next(c for c in CASES if not c.faults and not c.kills))
+def baseline_of(case: Case) -> Row:
+    """The fault-free run the case's error envelope is measured against (measured once)."""
+    if case.baseline not in BASELINES:
+        BASELINES[case.baseline] = measure(next(c for c in CASES if c.name == case.baseline))
+    return BASELINES[case.baseline]
 
 
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("case", SUITE, ids=[c.name for c in SUITE])
-def test_fault_case_over_real_processes(case: Case, baseline: Row, tmp_path: Path) -> None:
-    sc = scenario()
+def test_fault_case_over_real_processes(case: Case, tmp_path: Path) -> None:
+    baseline = baseline_of(case)
+    sc = scenario(case)
     out = tmp_path / "run"
     code, text = run_real(case, out, timeout_s=200.0)
     assert code == 0, text[-3000:]
@@ -49,6 +56,13 @@ def test_fault_case_over_real_processes(case: Case, baseline: Row, tmp_path: Pat
     envelope = baseline.max_error_m + case.allowance_m
     assert real.max_error_m <= envelope, f"max sync error {real.max_error_m:.2f} m > {envelope:.2f} m"
     assert real.min_separation_m >= SAFETY_SEPARATION_M
+    rec = real.extra["mcap"]
+    if case.isolates:  # the vote isolated the faulty reference, and no other, as in the one-process run
+        assert set(rec["isolated"]) == set(ref.extra["isolated"]) == {case.isolates}
+        t, _why = ref.extra["isolated"][case.isolates]
+        assert rec["isolated"][case.isolates] == t and 15.0 <= t <= 15.0 + 5.0
+    else:
+        assert not rec["isolated"]
     brk = real.breakaway_s
     if case.must_breakaway:
         assert brk is not None, "no breakaway"
@@ -64,7 +78,6 @@ def test_fault_case_over_real_processes(case: Case, baseline: Row, tmp_path: Pat
         assert brk is None, f"breakaway at {brk} s"
         assert real.modes[-1][1] == ModeKind.SYNCHRONIZED  # recovered once the faults stopped
     # the recording: every message the logger received, and every message that reached the bus
-    rec = real.extra["mcap"]
     assert rec["messages"] == rec["received"]
     wire = ref.extra["wire"]
     for key, n in wire.items():

@@ -433,3 +433,42 @@ def test_real_time_the_vote_isolates_the_drifting_reference(tmp_path: Path) -> N
     assert iso[0][1] == pytest.approx(want, abs=0.35)
     m = json.loads((out / "metrics.json").read_text())
     assert m["min_separation_m"] > 40.0 and m["breakaway_ordered_at_s"] is None
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+def test_real_time_a_lost_thruster_delivers_nothing_from_its_time(tmp_path: Path) -> None:
+    """Real time (``--speed 5``) on thrusters, bow1 lost at 5 s: the MCAP's ThrusterStatus says so from the
+    tick after 5 s, bow1 delivers nothing from then on while the others still work, and the plant applied
+    what the thrusters delivered (state τ = the sum of their forces and moments)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+    from shipsync.ship.thrusters import paper_thrusters
+
+    p = _write(tmp_path, "rt-lost", "[thrusters]\nenabled = true\n[[thrusters.faults]]\nat_s = 5.0\n"
+               'thruster = "bow1"\nkind = "lost"\n', base=SCENARIOS / "transit.toml")
+    out = tmp_path / "rt"
+    r = subprocess.run([sys.executable, "-m", "shipsync", "up", str(p), "--duration", "12", "--speed", "5",
+                        "--viewer", "none", "--allow-overruns", "--alive-timeout", "120", "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    status: dict[float, dict[str, tuple[float, float, str]]] = {}
+    tau: dict[float, tuple[float, float, float]] = {}
+    with open(out / "run.mcap", "rb") as f:
+        for _s, ch, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            if ch.topic.endswith("/thrusters/supply"):
+                status.setdefault(round(msg.stamp, 3), {})[msg.name] = (msg.delivered.x, msg.delivered.y, msg.fault)
+            elif ch.topic.endswith("/state/supply"):
+                tau[round(msg.stamp, 3)] = (msg.tau.x, msg.tau.y, msg.tau.yaw)
+    full = {t: s for t, s in status.items() if len(s) == 4}
+    assert len(full) > 100
+    lost = sorted(t for t, s in full.items() if s["bow1"][2] == "lost")
+    assert lost and lost[0] == pytest.approx(5.1, abs=1e-6) and all(t in lost for t in full if t > 5.1)
+    assert all(full[t]["bow1"][:2] == (0.0, 0.0) for t in lost)
+    assert any(abs(full[t]["bow2"][1]) > 0.0 for t in lost)
+    pos = {s.name: (s.x, s.y) for s in paper_thrusters()}
+    for t, s in full.items():
+        x = sum(v[0] for v in s.values())
+        y = sum(v[1] for v in s.values())
+        n = sum(pos[k][0] * v[1] - pos[k][1] * v[0] for k, v in s.items())
+        assert tau[t] == pytest.approx((x, y, n), rel=1e-9, abs=1e-6)

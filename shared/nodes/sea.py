@@ -149,8 +149,9 @@ class References:
         fixes = []
         for ref, kind in zip(self.refs, self.kinds, strict=True):
             if kind == "range-bearing" and isinstance(ref, RangeBearingReference):
-                last = ref._last if ref._last is not None else (x, y)
-                fixes.append(ref.measure_relative(t, x, y, psi, *main) if main is not None else last)
+                # without the main ship's position (none received yet) the laser repeats its last fix (before
+                # its first: the point itself, once, noise-free)
+                fixes.append(ref.measure_relative(t, x, y, psi, *main) if main is not None else ref.last or (x, y))
             else:
                 fixes.append(ref.measure(t, x, y))
         self.fixes = fixes

@@ -81,6 +81,11 @@ class PositionReference:
         self._rng = random.Random(seed)
         self._last: Vec2 | None = None
 
+    @property
+    def last(self) -> Vec2 | None:
+        """The last fix given (None before the first)."""
+        return self._last
+
     def _faulted(self, t: float) -> tuple[float, float, float, bool]:
         """(bias x, bias y, noise factor, frozen) at t: the constant bias and every fault begun by then."""
         bx, by = self.bias

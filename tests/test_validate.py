@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from shipsync.config.scenario import load_scenario
 from shipsync.engine.sim import run_faulted
@@ -287,6 +287,9 @@ def test_never_accepts_a_stamp_beyond_now_plus_tolerance(msgs: list[tuple[int, i
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.integers(0, 30), st.integers(-40, 2), st.integers(0, 40), st.floats(-2000, 2000),
                           st.floats(-3.1, 3.1)), max_size=80))
+# found by this test: a conflict withdrew a fix, which stayed the jump gate's reference (a heading 1.9 rad
+# off the genuine stream), so the genuine fixes were refused as jumps for longer than the grace
+@example([(1, -1, 0, 0.0, 1.0), (22, 1, 0, 0.0, 2.0), (24, -1, 0, 0.0, 0.0)])
 def test_genuine_in_order_traffic_is_never_locked_out(adversary: list[tuple[int, int, int, float, float]]) -> None:
     """Whatever came before (forged, skewed, conflicting, jumped messages with the genuine source), a
     genuine stream is accepted within reanchor_s plus two periods, and from then on every message."""

@@ -97,25 +97,31 @@ class Limits:
 
 class _Key:
     """What a validator remembers of one (key, publisher): the newest accepted stamp and seq, and the last
-    :data:`RECENT` accepted messages by stamp (for duplicates, conflicts and withdrawals)."""
+    :data:`RECENT` accepted messages by stamp (for duplicates, conflicts and withdrawals), each with the jump
+    gate's reference it set (measured kinds), so a withdrawal can put the reference back."""
 
-    __slots__ = ("clock", "distrust_until", "lag", "recent", "seq", "stamp")
+    __slots__ = ("base", "clock", "distrust_until", "lag", "recent", "seq", "stamp")
 
     def __init__(self) -> None:
         self.stamp, self.seq = -math.inf, -1
-        self.recent: dict[float, list[Any]] = {}  # stamp -> [seq, message (None: withdrawn), age when accepted]
+        # stamp -> [seq, message (None: withdrawn), age when accepted, the pose reference it set (or None)]
+        self.recent: dict[float, list[Any]] = {}
+        self.base: Any = None   # the pose reference of the newest kept message no longer in ``recent``
         self.distrust_until = -math.inf
         self.lag = 0.0          # while distrusted: the least age a message must have (its publisher's usual)
         self.clock: tuple[float, float, float, int] | None = None  # clock evidence: now0, stamp0, stamp, n
 
-    def accept(self, stamp: float, seq: int, msg: Any, age: float) -> None:
+    def accept(self, stamp: float, seq: int, msg: Any, age: float, ref: Any = None) -> None:
         r = self.recent
         if stamp < self.stamp:  # the publisher's clock re-anchored back: its old timeline is gone
+            self.base = self.ref_before(math.inf)
             r.clear()
         self.stamp, self.seq, self.clock = stamp, seq, None
-        r[stamp] = [seq, msg, age]
+        r[stamp] = [seq, msg, age, ref]
         if len(r) > RECENT:
-            del r[next(iter(r))]
+            old = r.pop(next(iter(r)))
+            if old[1] is not None and old[3] is not None:
+                self.base = old[3]
 
     def withdraw_from(self, stamp: float) -> tuple[list[Any], Any]:
         """Withdraw every message accepted at ``stamp`` or later; returns them and the newest one before
@@ -128,6 +134,11 @@ class _Key:
         ages = sorted(e[2] for _t, e in kept)
         self.lag = max(ages[len(ages) // 2], 0.0) if ages else 0.0
         return gone, (kept[-1][1][1] if kept else None)
+
+    def ref_before(self, stamp: float) -> Any:
+        """The pose reference set by the newest message still standing before ``stamp`` (None: never one)."""
+        kept = [e[3] for t, e in sorted(self.recent.items()) if t < stamp and e[1] is not None and e[3] is not None]
+        return kept[-1] if kept else self.base
 
     def __eq__(self, other: object) -> bool:  # for snapshots of a validator's state (tests)
         return isinstance(other, _Key) and all(getattr(self, a) == getattr(other, a) for a in self.__slots__)
@@ -370,7 +381,9 @@ class InputValidator:
                     self._event(f"{suffix}: position reference moved ({why}; consistent for "
                                 f"≥ {self.reanchor_s:g} s)", t_rx)
             self._track.pop(src, None)
-            self._pose[src] = (taken, pose, t_rx)
+            ref = self._pose[src] = (taken, pose, t_rx)
+        else:
+            ref = None
         if st is None:
             st = self._last[src] = _Key()
         elif seq < st.seq and stamp > st.stamp:
@@ -378,7 +391,7 @@ class InputValidator:
         if clock_jump:
             self._event(f"{suffix}: {msg.source}'s clock re-anchored from {st.stamp:.3f} s back to "
                         f"{stamp:.3f} s", now if now is not None else stamp)
-        st.accept(stamp, seq, msg, now - stamp if now is not None else 0.0)
+        st.accept(stamp, seq, msg, now - stamp if now is not None else 0.0, ref)
         self.accepted += 1
         return None
 
@@ -388,6 +401,13 @@ class InputValidator:
         what was accepted after it (a forger pre-empting several ticks), and the key distrusted."""
         gone, before = st.withdraw_from(stamp)
         self.withdrawn.extend((suffix, m, before) for m in gone)
+        if src in self._pose:  # a withdrawn fix is no reference for the jump gate: back to the one before it
+            self._track.pop(src, None)
+            ref = st.ref_before(stamp)
+            if ref is None:
+                del self._pose[src]
+            else:
+                self._pose[src] = ref
         st.distrust_until = (now if now is not None else st.stamp) + self.reanchor_s
         return self._reject("conflict", f"two different messages from {src[1]} for {stamp:.3f} s "
                             f"(seq {st.recent[stamp][0]} and {msg.seq}): both withdrawn")

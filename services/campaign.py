@@ -2,7 +2,8 @@
 
 - ``run CAMPAIGN --out DIR``: every run of the campaign (a shipped one by name, or a file), one Parquet
   row each in ``DIR/results/``; ``--scheduler tcp://HOST:8786`` uses an existing cluster, otherwise a
-  local one over this machine's cores; ``--resume`` continues an interrupted campaign.
+  local one over this machine's cores; ``--resume`` continues an interrupted campaign and runs again the
+  runs that failed (``--no-retry``: not those); ``--runs-per-task N`` fixes the chunk size (default: automatic).
 - ``report DIR``: ``DIR/report/`` with the plots and ``index.html``.
 - ``rerun DIR RUN``: one run again, with its MCAP; checks that its state digest equals the campaign's.
 """
@@ -24,7 +25,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--scheduler", metavar="tcp://HOST:8786", help="an existing Dask scheduler (default: a "
                    "local cluster)")
     r.add_argument("--workers", type=int, help="local cluster: worker processes (default: the cores)")
-    r.add_argument("--resume", action="store_true", help="continue the campaign in --out where it stopped")
+    r.add_argument("--resume", action="store_true", help="continue the campaign in --out where it stopped, running "
+                   "again the runs that failed (a lost worker) or raised")
+    r.add_argument("--no-retry", action="store_true", help="with --resume: keep the failed runs' rows, run only "
+                   "the missing ones")
+    r.add_argument("--runs-per-task", type=int, metavar="N", help="runs per Dask task (default: automatic, from "
+                   "the measured per-run cost and per-task overhead; the runs without faults in large batches)")
     r.add_argument("--dry-run", action="store_true", help="list the runs' commands, run nothing")
     r.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     rep = sub.add_parser("report", help="plots and an HTML page of a campaign's results")
@@ -50,6 +56,10 @@ def _run(args: argparse.Namespace) -> int:
     c = load_campaign(args.campaign)
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: must be ≥ 1")
+    if args.runs_per_task is not None and args.runs_per_task < 1:
+        raise UserError(f"--runs-per-task {args.runs_per_task}: must be ≥ 1")
+    if args.no_retry and not args.resume:
+        raise UserError("--no-retry: only with --resume")
     if args.dry_run:
         for spec in c.runs:
             print(spec.run_id, command(spec, f"runs/{c.name}"))
@@ -78,13 +88,19 @@ def _run(args: argparse.Namespace) -> int:
                 def progress(done: int, total: int, passed: int, failed: int) -> None:
                     bar.update(task, completed=done, description=f"{c.name}: {passed} passed, {failed} failed")
 
-                s = run_campaign(c, out, client, resume=args.resume, on_progress=progress)
+                s = run_campaign(c, out, client, resume=args.resume, retry=not args.no_retry,
+                                 runs_per_task=args.runs_per_task, on_progress=progress)
         else:
-            s = run_campaign(c, out, client, resume=args.resume)
+            s = run_campaign(c, out, client, resume=args.resume, retry=not args.no_retry,
+                             runs_per_task=args.runs_per_task)
     if not args.quiet:
         print(f"{c.name}: {s.ran} runs in {s.wall_s:.1f} s on {s.workers} workers "
               f"({s.skipped} already done), {s.passed} passed, {s.ran - s.passed - s.failed} did not, "
               f"{s.failed} failed to run; results in {out}/results")
+        over = f" ({1e3 * s.overhead_s:.1f} ms per empty task" if s.overhead_s == s.overhead_s else ""
+        over += (f", {s.run_s:.3f} s per run)" if s.run_s == s.run_s else ")") if over else ""
+        print(f"{s.tasks} tasks, up to {s.runs_per_task} runs with faults per task{over}"
+              + (f"; {s.retried} failed runs run again" if s.retried else ""))
     if s.interrupted:
         print(f"interrupted: shipsync campaign run {args.campaign} --out {out} --resume continues", file=sys.stderr)
         return 130

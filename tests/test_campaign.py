@@ -90,6 +90,39 @@ def test_campaign_expands_deterministically(tmp_path: Path) -> None:
     assert len(load_campaign("fault-matrix").runs) == 370 and len(load_campaign("smoke").runs) <= 60
 
 
+def test_auto_chunk_holds_the_scheduler_to_its_share() -> None:
+    from shipsync.campaign.runner import MAX_RUNS_PER_TASK, SCHEDULER_FRACTION, TASKS_PER_WORKER, auto_chunk
+
+    nan = float("nan")
+    assert auto_chunk(nan, 0.5, 10_000, 2) == auto_chunk(0.005, nan, 10_000, 2) == auto_chunk(0.0, 0.5, 10_000, 2) == 1
+    # 3,200 workers, 1 ms a task, runs of 0.5 s: the scheduler would be busy 3200 × 1 ms / 0.5 s = 6.4× over
+    n = auto_chunk(0.001, 0.5, 10**7, 3200)
+    assert n == 128 and 3200 * 0.001 / (n * 0.5) <= SCHEDULER_FRACTION < 3200 * 0.001 / ((n - 1) * 0.5)
+    assert auto_chunk(0.005, 0.5, 10**6, 2) == 1  # here: 2 workers keep a 5 ms scheduler 2 % busy
+    assert auto_chunk(0.005, 0.1, 10**6, 2) == 2
+    assert auto_chunk(0.001, 0.5, 100_000, 3200) == 100_000 // (TASKS_PER_WORKER * 3200)  # the tail stays spread
+    assert auto_chunk(0.01, 0.001, 10**9, 3200) == MAX_RUNS_PER_TASK
+    sizes = [auto_chunk(0.002, r, 10**6, 64) for r in (0.05, 0.1, 0.5, 1.0, 5.0)]
+    assert sizes == sorted(sizes, reverse=True)  # longer runs, fewer per task
+
+
+def test_reference_heading_is_the_heading_of_the_judged_window() -> None:
+    from shipsync.campaign.capability import reference_heading
+
+    h = reference_heading(load_scenario("station-keeping"))  # holds 30° throughout
+    assert h.deg == pytest.approx(30.0) and abs(h.spread_min_deg) < 1e-9 and abs(h.spread_max_deg) < 1e-9
+    turn = load_scenario("turn")  # 0° → 90° from 300 s at 0.3 °/s; judged from 300 s
+    start, end = reference_heading(turn, 0.0), reference_heading(turn, turn.duration_s)
+    assert start.deg == pytest.approx(0.0) and end.deg == pytest.approx(90.0, abs=1e-3)
+    mean = reference_heading(turn)
+    assert 0.0 < mean.deg < 90.0 and mean.at_s is None
+    assert mean.spread_min_deg == pytest.approx(-mean.deg, abs=0.5) and mean.spread_max_deg == pytest.approx(
+        90.0 - mean.deg, abs=1e-3)
+    paper = load_scenario("paper")  # starts at 0°, on 20° long before its window
+    assert reference_heading(paper, 0.0).deg == pytest.approx(0.0)
+    assert reference_heading(paper).deg == pytest.approx(20.0, abs=1e-6)
+
+
 @pytest.mark.parametrize(("edit", "says"), [
     ('name = "tiny"', "unknown key"),  # replaced below by a stray key
     ('"environment.current_speed" = [0.0, 1.5]', "environment.current_sped: unknown key"),
@@ -173,6 +206,16 @@ def test_local_campaign_report_rerun_and_resume(tmp_path: Path) -> None:
     assert _cli("campaign", "rerun", str(out), "r999999").returncode == 2
 
 
+def _workers_seen(out: Path) -> set[str]:
+    import pyarrow.parquet as pq
+    from shipsync.campaign.results import RESULTS
+
+    seen: set[str] = set()
+    for part in sorted((out / RESULTS).glob("part-*.parquet")):
+        seen.update(w for w in pq.read_table(part, columns=["worker"]).column("worker").to_pylist() if w)
+    return seen
+
+
 def _port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -180,14 +223,18 @@ def _port() -> int:
 
 
 @pytest.fixture
-def dask_cluster(tmp_path: Path) -> Iterator[tuple[str, list[subprocess.Popen[bytes]]]]:
+def dask_cluster(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[str, list[subprocess.Popen[bytes]]]]:
     """A real ``dask scheduler`` and two ``dask worker`` processes (one thread each, no nanny: a killed
-    worker stays dead) on 127.0.0.1; stopped by pid."""
+    worker stays dead) on 127.0.0.1; stopped by pid. An indirect parameter gives the scheduler's
+    ``distributed.scheduler.allowed-failures`` (default: Dask's, 3)."""
     port = _port()
     addr = f"tcp://127.0.0.1:{port}"
     log = open(tmp_path / "dask.log", "wb")  # noqa: SIM115 - closed at teardown
+    env = dict(os.environ)
+    if getattr(request, "param", None) is not None:
+        env["DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES"] = str(request.param)
     procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=log, stderr=log)]
+                               "--no-dashboard"], stdout=log, stderr=log, env=env)]
     workers = []
     try:
         from distributed import Client
@@ -223,9 +270,14 @@ def dask_cluster(tmp_path: Path) -> Iterator[tuple[str, list[subprocess.Popen[by
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize(("dask_cluster", "per_task"), [(None, None), (0, 3)], indirect=["dask_cluster"],
+                         ids=["auto-chunks-retried", "3-per-task-failed-then-resumed"])
 def test_worker_killed_mid_campaign_loses_no_run(tmp_path: Path,
-                                                 dask_cluster: tuple[str, list[subprocess.Popen[bytes]]]) -> None:
+                                                 dask_cluster: tuple[str, list[subprocess.Popen[bytes]]],
+                                                 per_task: int | None) -> None:
+    """A worker killed mid-campaign: its chunks go to the other worker (Dask's 3 allowed failures), or,
+    with none allowed, their runs are each written as failed, and ``--resume`` runs them again."""
     from shipsync.campaign.results import read_results
 
     addr, workers = dask_cluster
@@ -234,26 +286,45 @@ def test_worker_killed_mid_campaign_loses_no_run(tmp_path: Path,
                   .replace('faults = ["",', 'faults = ["delay,key=est,delay_s=0.2",'))
     c = load_campaign(camp)
     out = tmp_path / "out"
-    run = subprocess.Popen([SHIPSYNC, "campaign", "run", str(camp), "--out", str(out), "--scheduler", addr],
+    chunking = ["--runs-per-task", str(per_task)] if per_task else []
+    run = subprocess.Popen([SHIPSYNC, "campaign", "run", str(camp), "--out", str(out), "--scheduler", addr, *chunking],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while not list((out / "results").glob("part-*.parquet")) and time.monotonic() < deadline:
-            time.sleep(0.2)  # the first results are written: the campaign is under way
+        deadline = time.monotonic() + 180
+        while len(_workers_seen(out)) < 2 and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.2)  # both workers have written results: the campaign is under way on both
         assert run.poll() is None, "the campaign ended before the kill"
         os.kill(workers[0].pid, signal.SIGKILL)
-        _, stderr = run.communicate(timeout=240)
+        stdout, stderr = run.communicate(timeout=300)
     finally:
         if run.poll() is None:
             run.kill()
             run.wait()
     assert run.returncode == 0, stderr
+    if per_task:
+        assert f"up to {per_task} runs with faults per task" in stdout, stdout
     ids = _ids(out)
     assert set(ids) == {r.run_id for r in c.runs} and set(ids.values()) == {1}, ids
     data = read_results(out)
     assert all(s == "ok" or (s == "failed" and e) for s, e in zip(data["status"], data["error"], strict=True))
     assert len({w for w in data["worker"] if w}) >= 2  # both workers ran some
     assert workers[0].poll() is not None and workers[1].poll() is None
+    failed = {r for r, s in zip(data["run_id"], data["status"], strict=True) if s == "failed"}
+    if not per_task:
+        assert not failed  # retried on the other worker
+        return
+    # none allowed: the chunks the dead worker held are failed, whole, with the reason
+    chunks = [{r.run_id for r in c.runs[i:i + per_task]} for i in range(0, len(c.runs), per_task)]
+    assert failed and all(ch <= failed or not ch & failed for ch in chunks), failed
+    assert all("KilledWorker" in e for e, s in zip(data["error"], data["status"], strict=True) if s == "failed")
+    r = _cli("campaign", "run", str(camp), "--out", str(out), "--scheduler", addr, "--resume", "--no-retry")
+    assert r.returncode == 0 and "0 runs" in r.stdout, r.stdout + r.stderr  # kept as they were
+    r = _cli("campaign", "run", str(camp), "--out", str(out), "--scheduler", addr, "--resume", timeout=300)
+    assert r.returncode == 0 and f"{len(failed)} runs" in r.stdout, r.stdout + r.stderr
+    assert f"{len(failed)} failed runs run again" in r.stdout, r.stdout
+    again = read_results(out)
+    assert set(again["run_id"]) == {x.run_id for x in c.runs} and set(again["status"]) == {"ok"}
+    assert sum(_ids(out).values()) == len(c.runs) + len(failed)  # the failed rows stay, superseded
 
 
 @pytest.mark.slow
@@ -268,7 +339,9 @@ def test_capability_tiny(tmp_path: Path, dask_cluster: tuple[str, list[subproces
     r = _cli(*args)
     assert r.returncode == 0, r.stderr
     t = pq.read_table(out / "capability.parquet").to_pydict()
-    assert t["rel_dir_deg"] == [0.0, 90.0, 180.0, 270.0]
+    assert t["rel_dir_deg"] == [0.0, 90.0, 180.0, 270.0] and t["case"] == ["scenario"] * 4
+    # relative to the main ship's heading over the judged window (5–20 s: 0°, its turn starts at 20 s)
+    assert t["heading_deg"] == [0.0] * 4 and t["current_dir_deg"] == t["rel_dir_deg"]
     assert all(0.0 <= v <= 2.0 for v in t["capability_m_s"])
     assert any(not a for a in t["at_least"])  # somewhere the current wins before 2 m/s
     assert (out / "capability.png").read_bytes()[:4] == b"\x89PNG"
@@ -276,3 +349,33 @@ def test_capability_tiny(tmp_path: Path, dask_cluster: tuple[str, list[subproces
     assert _cli(*args[:-3], "--out", str(tmp_path / "cap2"), "--quiet").returncode == 0
     assert pq.read_table(tmp_path / "cap2" / "capability.parquet").to_pydict() == t  # same call, same polar
     assert _cli("capability", "faults", "--criterion", "max_error_xy_m <", "--out", str(out)).returncode == 2
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_capability_with_a_lost_thruster(tmp_path: Path,
+                                         dask_cluster: tuple[str, list[subprocess.Popen[bytes]]]) -> None:
+    import pyarrow.parquet as pq
+    from shipsync.campaign.execute import execute_run
+    from shipsync.campaign.spec import RunSpec
+
+    addr, _ = dask_cluster
+    out = tmp_path / "cap"
+    r = _cli("capability", "faults", "--step-deg", "180", "--duration", "20", "--max-speed", "2", "--tol", "1",
+             "--lost-thruster", "bow1", "--scheduler", addr, "--out", str(out), timeout=360)
+    assert r.returncode == 0, r.stderr
+    assert "all thrusters:" in r.stdout and "bow1 lost:" in r.stdout
+    t = pq.read_table(out / "capability.parquet").to_pydict()
+    assert t["case"] == ["all thrusters"] * 2 + ["bow1 lost"] * 2 and t["rel_dir_deg"] == [0.0, 180.0] * 2
+    assert all(0.0 <= v <= 2.0 for v in t["capability_m_s"]) and all(n >= 1 for n in t["runs"])
+    assert (out / "capability.png").read_bytes()[:4] == b"\x89PNG"
+    intact, lost = out / "faults-thrusters.toml", out / "faults-thrusters-bow1-lost.toml"
+    a, b = load_scenario(intact).thrusters, load_scenario(lost).thrusters
+    assert a.enabled and not a.faults and b.enabled
+    assert [(f.thruster, f.kind, f.at_s) for f in b.faults] == [("bow1", "lost", 0.0)]
+    # the variants are other runs: no thrusters, all thrusters, one lost give three different states
+    ov = (("environment.current_speed", 1.0), ("environment.current_dir_deg", 90.0))
+    digests = {execute_run(RunSpec(f"x{i}", str(s), 11, 8.0, ov, (), ov))["state_digest"]
+               for i, s in enumerate(("faults", intact, lost))}
+    assert len(digests) == 3
+    assert _cli("capability", "faults", "--lost-thruster", "bow9", "--out", str(out)).returncode == 2

@@ -66,13 +66,14 @@ def _metrics(r: SimRun) -> dict[str, Any]:
 
 def execute_run(spec: RunSpec, criteria: Sequence[Criterion] = ()) -> dict[str, Any]:
     """Run ``spec``; a run that raises is a row with ``status = "error"`` and the message, not a lost run."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     row: dict[str, Any] = {"run_id": spec.run_id, "status": "ok", "error": ""}
     try:
         row.update(_metrics(simulate_run(spec)))
     except Exception as exc:  # a bad plug-in, a diverging run: reported in its row, the campaign goes on
         row.update(status="error", error=f"{type(exc).__name__}: {exc}"[:500])
     row["run_wall_s"] = time.perf_counter() - t0
+    row["run_cpu_s"] = time.process_time() - c0  # the worker's CPU time: the run's cost whatever the load
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     judge(row, criteria)
     return row
@@ -100,23 +101,29 @@ def execute_chunk(specs: Sequence[RunSpec], criteria: Sequence[Criterion] = (),
     for members in groups.values():
         if len(members) < min_batch:
             continue
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             r = run_batch([sc for _, sc in members], digest=True)
         except BatchUnsupported:
             continue
         wall = (time.perf_counter() - t0) / len(members)
+        cpu = (time.process_time() - c0) / len(members)
         for (i, _sc), m in zip(members, r.metrics, strict=True):
             if m is None:
                 continue
             row: dict[str, Any] = {"run_id": specs[i].run_id, "status": "ok", "error": ""}
             row.update({k: m.get(k) for k in METRIC_COLUMNS if k in m})
             row.update(faults_injected=0, predicted_ticks=0, breakaway=r.breakaway, engine="batch",
-                       run_wall_s=wall, worker=worker)
+                       run_wall_s=wall, run_cpu_s=cpu, worker=worker)
             judge(row, criteria)
             rows[i] = row
     return [row if row is not None else execute_run(spec, criteria)
             for spec, row in zip(specs, rows, strict=True)]
+
+
+def noop(i: int) -> int:
+    """An empty task: the campaign measures the cluster's cost per task with a burst of them."""
+    return i
 
 
 def judge(row: dict[str, Any], criteria: Sequence[Criterion]) -> None:

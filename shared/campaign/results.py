@@ -2,9 +2,10 @@
 
 Rows are buffered and written as a new part file every ``flush_s`` seconds or ``flush_rows`` rows (and
 when the campaign stops, Ctrl-C included), so a crash loses at most the last few seconds of finished runs,
-and those are simply run again by ``--resume``. A part is written under a temporary name and renamed, so
-a half-written part never exists. ``DIR/campaign.json`` records the campaign (its digest: ``--resume``
-refuses another campaign's folder).
+and those are simply run again by ``--resume``, as are the runs whose row says ``failed`` or ``error``
+(unless ``--no-retry``): a run written twice is read as its last row. A part is written under a
+temporary name and renamed, so a half-written part never exists. ``DIR/campaign.json`` records the
+campaign (its digest: ``--resume`` refuses another campaign's folder).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def schema_for(c: Campaign) -> Any:
                for k, _ in c.sample_ranges]
     fields += [(k, names[t]) for k, t in METRIC_COLUMNS.items()]
     fields += [(f"pass.{cr.name}", pa.bool_()) for cr in c.criteria] + [("pass", pa.bool_())]
-    fields += [("run_wall_s", pa.float64()), ("worker", pa.string()),
+    fields += [("run_wall_s", pa.float64()), ("run_cpu_s", pa.float64()), ("worker", pa.string()),
                ("shipsync_version", pa.string()), ("git_commit", pa.string()), ("command", pa.string()),
                ("spec", pa.string())]
     return pa.schema(fields)
@@ -83,11 +84,15 @@ class ResultStore:
         (out / "campaign.toml").write_text(campaign.text, encoding="utf-8")
         self.next_part = 1 + max((int(p.stem.split("-")[1]) for p in existing), default=0)
 
-    def done(self) -> set[str]:
-        """The run ids already in the results (a resumed campaign skips them)."""
+    def done(self, retry: bool = True) -> tuple[set[str], set[str]]:
+        """(the run ids a resumed campaign skips, the ids whose last row is ``failed`` or ``error``). With
+        ``retry`` the latter are not skipped: they run again, and their new row supersedes the old one."""
         if not any(self.dir.glob("part-*.parquet")):
-            return set()
-        return set(read_results(self.out, columns=["run_id"])["run_id"])
+            return set(), set()
+        data = read_results(self.out, columns=["run_id", "status"])
+        bad = {rid for rid, st in zip(data["run_id"], data["status"], strict=True) if st != "ok"}
+        ids = set(data["run_id"])
+        return (ids - bad if retry else ids), bad
 
     def add(self, row: dict[str, Any]) -> None:
         self.buffer.append(row)

@@ -1,7 +1,9 @@
 """``shipsync capability SCENARIO``: the station-keeping capability polar (:mod:`shipsync.campaign.capability`).
 
-For each direction every ``--step-deg`` relative to the main ship's heading, the largest current speed at
-which the run meets ``--criterion``, by bisection on a Dask cluster (local, or ``--scheduler``). Writes
+For each direction every ``--step-deg`` relative to the main ship's heading over the evaluation window (its
+circular mean, or at ``--heading-at S``), the largest current speed at which the run meets ``--criterion``,
+by bisection on a Dask cluster (local, or ``--scheduler``). ``--lost-thruster NAME``: the same with the
+supply ship's thrusters modelled, all working and with NAME lost, both on one polar. Writes
 ``OUT/capability.png`` (polar), ``OUT/capability.csv`` and ``OUT/capability.parquet``.
 """
 
@@ -12,6 +14,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from shipsync.config.scenario import THRUSTER_NAMES
 from shipsync.errors import UserError
 
 DEFAULT_CRITERION = "max_error_xy_m < 5 and min_separation_m > 35"
@@ -25,6 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tol", type=float, default=0.05, help="bisection tolerance, m/s (default 0.05)")
     p.add_argument("--duration", type=float, help="simulated seconds of each run (default: the scenario's)")
     p.add_argument("--seed", type=int, help="the runs' seed (default: the scenario's)")
+    p.add_argument("--heading-at", type=float, metavar="S", help="directions relative to the main ship's planned "
+                   "heading at S seconds (default: its circular mean over the evaluation window)")
+    p.add_argument("--lost-thruster", choices=THRUSTER_NAMES, help="with the thrusters modelled ([thrusters] "
+                   "enabled): the polar with all working and with this one lost from the start")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="an existing Dask scheduler")
     p.add_argument("--workers", type=int, help="local cluster: worker processes (default: the cores)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/capability-<scenario>)")
@@ -32,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shipsync.campaign.capability import capability
+    from shipsync.campaign.capability import Direction, capability, reference_heading, thruster_cases
     from shipsync.campaign.criteria import parse_criterion
     from shipsync.campaign.runner import dask_client
     from shipsync.campaign.spec import METRICS
@@ -46,21 +53,42 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--max-speed {args.max_speed}: must be > 0")
     if not (0 < args.tol < args.max_speed):
         raise UserError(f"--tol {args.tol}: must be > 0 and < --max-speed")
-    if args.duration is not None:
-        if not (args.duration > 0 and math.isfinite(args.duration)):
-            raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
-        sc.with_overrides(duration_s=args.duration)
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
     if args.seed is not None and args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be ≥ 0")
+    if args.heading_at is not None and not (args.heading_at >= 0 and math.isfinite(args.heading_at)):
+        raise UserError(f"--heading-at {args.heading_at}: must be a time ≥ 0 in seconds")
     out = args.out or Path("runs") / f"capability-{sc.name}"
     out.mkdir(parents=True, exist_ok=True)
+    if args.duration is not None:
+        sc = sc.with_overrides(duration_s=args.duration)
+    if args.heading_at is not None and args.heading_at > sc.duration_s:
+        raise UserError(f"--heading-at {args.heading_at}: after the run's end ({sc.duration_s:g} s)")
+    heading = reference_heading(sc, args.heading_at)
+    cases = [("", args.scenario)]
+    if args.lost_thruster:
+        cases = thruster_cases(args.scenario, args.lost_thruster, out)
+    results: list[tuple[str, list[Direction]]] = []
     with dask_client(args.scheduler, args.workers) as client:
-        dirs = capability(client, args.scenario, crit, step_deg=args.step_deg, v_max=args.max_speed, tol=args.tol,
-                          duration_s=args.duration, seed=args.seed,
-                          on_step=None if args.quiet else lambda k, n: print(f"bisection step {k}/{n}"))
-    rows = {"rel_dir_deg": [d.rel_deg for d in dirs], "current_dir_deg": [d.current_dir_deg for d in dirs],
-            "capability_m_s": [d.capability for d in dirs], "fails_at_m_s": [None if d.capped else d.hi for d in dirs],
-            "at_least": [d.capped for d in dirs], "runs": [d.runs for d in dirs]}
+        for label, scenario in cases:
+            dirs = capability(client, scenario, crit, step_deg=args.step_deg, v_max=args.max_speed, tol=args.tol,
+                              duration_s=args.duration, seed=args.seed, heading=heading,
+                              on_step=None if args.quiet else
+                              lambda k, n, label=label: print(f"{label or sc.name}: bisection step {k}/{n}"))
+            results.append((label, dirs))
+    rows: dict[str, list[Any]] = {"case": [], "rel_dir_deg": [], "current_dir_deg": [], "capability_m_s": [],
+                                  "fails_at_m_s": [], "at_least": [], "runs": [], "heading_deg": []}
+    for label, dirs in results:
+        for d in dirs:
+            rows["case"].append(label or "scenario")
+            rows["rel_dir_deg"].append(d.rel_deg)
+            rows["current_dir_deg"].append(d.current_dir_deg)
+            rows["capability_m_s"].append(d.capability)
+            rows["fails_at_m_s"].append(None if d.capped else d.hi)
+            rows["at_least"].append(d.capped)
+            rows["runs"].append(d.runs)
+            rows["heading_deg"].append(heading.deg)
     import pyarrow as pa
     import pyarrow.csv as pcsv
     import pyarrow.parquet as pq
@@ -68,31 +96,41 @@ def run(args: argparse.Namespace) -> int:
     table = pa.table(rows)
     pq.write_table(table, out / "capability.parquet")
     pcsv.write_csv(table, out / "capability.csv")
-    _polar(dirs, sc.name, args.criterion, args.max_speed, out / "capability.png")
+    _polar(results, sc.name, args.criterion, args.max_speed, heading, out / "capability.png")
     if not args.quiet:
-        for d in dirs:
-            print(f"{d.rel_deg:6.1f}°  {'≥' if d.capped else ' '}{d.capability:.3f} m/s")
+        when = "its circular mean over the evaluation window" if heading.at_s is None else f"at {heading.at_s:g} s"
+        print(f"relative to the main ship's planned heading {heading.deg:.1f}° ({when}); over the window it "
+              f"strays {heading.spread_min_deg:+.1f}° … {heading.spread_max_deg:+.1f}° from it")
+        for label, dirs in results:
+            for d in dirs:
+                print(f"{label + ': ' if label else ''}{d.rel_deg:6.1f}°  {'≥' if d.capped else ' '}"
+                      f"{d.capability:.3f} m/s")
         print(f"wrote {out}/capability.png, capability.csv, capability.parquet")
     return 0
 
 
-def _polar(dirs: list, name: str, criterion: str, v_max: float, path: Path) -> None:
+def _polar(results: list[tuple[str, list[Any]]], name: str, criterion: str, v_max: float, heading: Any,
+           path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    th = [math.radians(d.rel_deg) for d in dirs] + [math.radians(dirs[0].rel_deg)]
-    r = [d.capability for d in dirs] + [dirs[0].capability]
-    fig = plt.figure(figsize=(6.5, 6.5))
+    fig = plt.figure(figsize=(6.5, 6.8))
     ax: Any = fig.add_subplot(projection="polar")  # a PolarAxes (matplotlib types it as Axes)
     ax.set_theta_zero_location("N")   # the bow up, angles clockwise, as a DP capability plot
     ax.set_theta_direction(-1)
-    ax.plot(th, r, "o-", color="tab:blue")
-    ax.fill(th, r, alpha=0.2, color="tab:blue")
+    for (label, dirs), color in zip(results, ("tab:blue", "tab:red", "tab:green"), strict=False):
+        th = [math.radians(d.rel_deg) for d in dirs] + [math.radians(dirs[0].rel_deg)]
+        r = [d.capability for d in dirs] + [dirs[0].capability]
+        ax.plot(th, r, "o-", color=color, label=label or None)
+        ax.fill(th, r, alpha=0.15, color=color)
+    if any(label for label, _ in results):
+        ax.legend(loc="lower left", bbox_to_anchor=(-0.12, -0.12), fontsize=8)
     ax.set_rlim(0, v_max)
-    ax.set_title(f"{name}: current speed [m/s] kept within\n{criterion}\n(direction it sets towards, "
-                 "relative to the main ship's heading)", fontsize=9)
+    when = "mean over the evaluation window" if heading.at_s is None else f"at {heading.at_s:g} s"
+    ax.set_title(f"{name}: current speed [m/s] kept within\n{criterion}\n(direction it sets towards, relative to "
+                 f"the main ship's heading {heading.deg:.0f}°, {when})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,10 +1,20 @@
 """Station-keeping capability: per environment direction, the largest current speed at which the supply
 ship still keeps station (a criterion on the run's metrics), found by bisection, like a DP capability plot.
 
-Directions are relative to the main ship's initial heading (``main.eta0``), every ``step_deg``; the
-current sets towards ``heading + direction`` (``environment.current_dir_deg``). Each bisection step is
-one batch of runs on the cluster, one per direction still open; the runs use the scenario's seed, so the
-same call gives the same polar. It assumes that what fails at one speed fails at every higher one.
+Directions are every ``step_deg`` relative to the main ship's heading *at the time the station keeping is
+judged* (:func:`reference_heading`): the circular mean of its planned heading over the evaluation window
+(``[evaluation] start_s`` to the end), or its planned heading at ``heading_at`` seconds. The current stays
+earth-fixed over the run, as at sea, and sets towards ``heading + direction``
+(``environment.current_dir_deg``), so each run is a plain ``shipsync sim`` of the scenario with two
+``--set`` overrides. A main ship that turns inside the window sees the current's relative direction
+change by the turn; :func:`reference_heading` reports that spread beside the polar.
+
+Each bisection step is one batch of runs on the cluster, one per direction still open; the runs use the
+scenario's seed, so the same call gives the same polar. It assumes that what fails at one speed fails at
+every higher one.
+
+:func:`thruster_cases` writes the scenario variants for "with one thruster lost": ``[thrusters]`` enabled,
+all working, and the same with a thruster ``lost`` from the start.
 """
 
 from __future__ import annotations
@@ -12,15 +22,66 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from shipsync.campaign.criteria import Criterion
 from shipsync.campaign.execute import execute_run
 from shipsync.campaign.spec import RunSpec
-from shipsync.config.scenario import load_scenario
+from shipsync.config.scenario import THRUSTER_NAMES, Scenario, load_scenario, scenario_path
+from shipsync.nodes.builtin import reference_for
 
 SPEED_KEY = "environment.current_speed"
 DIR_KEY = "environment.current_dir_deg"
+
+
+@dataclass(frozen=True)
+class Heading:
+    """The main ship's heading the directions are relative to, and how far its planned heading strays from
+    it over the evaluation window (degrees)."""
+
+    deg: float
+    spread_min_deg: float
+    spread_max_deg: float
+    at_s: float | None  # None: the circular mean over the window
+
+
+def reference_heading(sc: Scenario, at_s: float | None = None) -> Heading:
+    """The main ship's planned heading (the helm's reference, :func:`~shipsync.nodes.builtin.reference_for`)
+    at ``at_s``, or by default its circular mean over the evaluation window; and the least and largest
+    deviation of the planned heading from it over the window (0 for a ship on a straight course)."""
+    ref = reference_for(sc)
+    k0 = min(sc.steps, max(0, round(sc.evaluation.start_s / sc.dt)))
+    stride = max(1, round(1.0 / sc.dt))  # the plan's heading once a second is plenty: it turns at ≤ r_max
+    ks = sorted({*range(k0, sc.steps + 1, stride), sc.steps})
+    psis = [ref.sample(k)[0][2] for k in ks]
+    if at_s is not None:
+        psi0 = ref.sample(min(sc.steps, max(0, round(at_s / sc.dt))))[0][2]
+    else:
+        psi0 = math.atan2(sum(math.sin(p) for p in psis), sum(math.cos(p) for p in psis))
+    dev = [math.degrees(math.remainder(p - psi0, math.tau)) for p in psis]
+    return Heading(math.degrees(psi0) % 360.0, min(dev), max(dev), at_s)
+
+
+def thruster_cases(scenario: str, lost: str, folder: Path) -> list[tuple[str, str]]:
+    """(label, scenario file) for the capability with thrusters: ``[thrusters]`` enabled with all working,
+    and with ``lost`` lost from the start, each a file in ``folder`` whose ``base`` is ``scenario`` (the
+    workers of a cluster need ``folder`` at the same path)."""
+    if lost not in THRUSTER_NAMES:
+        raise ValueError(f"unknown thruster {lost!r}")
+    base = scenario_path(scenario).resolve()
+    sc = load_scenario(scenario)
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for label, fault in (("all thrusters", ""), (f"{lost} lost", f'\n[[thrusters.faults]]\nat_s = 0.0\n'
+                                                              f'thruster = "{lost}"\nkind = "lost"\n')):
+        name = f"{sc.name}-thrusters" + (f"-{lost}-lost" if fault else "")
+        path = folder / f"{name}.toml"
+        path.write_text(f"# the capability's variant of {base}\nbase = {str(base)!r}\nname = {name!r}\n\n"
+                        f"[thrusters]\nenabled = true\n{fault}", encoding="utf-8")
+        load_scenario(path)  # valid, or a one-line error now rather than on every worker
+        out.append((label, str(path)))
+    return out
 
 
 @dataclass
@@ -39,13 +100,17 @@ class Direction:
 
 def capability(client: Any, scenario: str, criterion: Criterion, *, step_deg: float = 15.0, v_max: float = 3.0,
                tol: float = 0.05, duration_s: float | None = None, seed: int | None = None,
+               heading: Heading | None = None,
                on_step: Callable[[int, int], None] | None = None) -> list[Direction]:
-    """The capability polar of ``scenario`` (a shipped name or a file), bisected to ``tol`` m/s."""
+    """The capability polar of ``scenario`` (a shipped name or a file), bisected to ``tol`` m/s, relative to
+    ``heading`` (default: :func:`reference_heading` of the scenario with ``duration_s``)."""
     sc = load_scenario(scenario)
-    heading = math.degrees(sc.main.eta0[2])
+    if duration_s is not None:
+        sc = sc.with_overrides(duration_s=duration_s)
+    heading_deg = (heading or reference_heading(sc)).deg
     seed = sc.seed if seed is None else seed
     n = max(1, round(360.0 / step_deg))
-    dirs = [Direction(i * step_deg, (heading + i * step_deg) % 360.0, 0.0, v_max) for i in range(n)]
+    dirs = [Direction(i * step_deg, (heading_deg + i * step_deg) % 360.0, 0.0, v_max) for i in range(n)]
     counter = [0]
 
     def batch(points: Sequence[tuple[Direction, float]]) -> list[bool]:

@@ -50,6 +50,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("view", "bench_view", "Viewing a recording", 600),
     Bench("memory", "bench_memory", "Memory against run length", 1200),
     Bench("batch", "bench_batch", "Campaign throughput: the batch engine", 1500),
+    Bench("campaign", "bench_campaign", "Campaign scaling: 1 and 2 workers", 1500),
 )
 BUDGET_S = 30 * 60
 
@@ -292,6 +293,28 @@ def render_batch(d: dict[str, Any]) -> Section:
         s.figures.append(Figure("batch engine on paper, B ≥ 1000, per core vs the scalar engine", f3(low, "×"),
                                 f"≥ {d['target_speedup_per_core']:g}×",
                                 verdict(low >= d["target_speedup_per_core"]), "batch"))
+    return s
+
+
+def render_campaign(d: dict[str, Any]) -> Section:
+    s = Section("Campaign scaling: 1 and 2 workers")
+    s.body += [
+        f"`{d['campaign']}` ({d['runs']} runs) on a fresh `LocalCluster` of 1 and of 2 worker processes, "
+        f"interleaved, {d['rounds']} of each (medians); the cluster's start not timed. The CPU-time bound is "
+        "the speed-up two free cores would give: T = max(busiest worker's CPU, (workers' + client's CPU) / 2).",
+        "",
+    ]
+    s.body += table(["workers", "wall s", "worker CPU s per run", "CPU bound s"], [
+        [w, f3(d["wall_s_median"][w]), f3(d["worker_cpu_s_per_run_median"][w]), f3(d["cpu_bound_s_median"][w])]
+        for w in ("1", "2")])
+    tiny = d.get("tiny_tasks", {})
+    for k, v in tiny.items():
+        s.body += [f"empty tasks on 2 workers, {k} ({v['n']}): {f3(v['wall_ms_per_task'])} ms a task, "
+                   f"{f3(v['client_cpu_ms_per_task'])} ms of the client's and scheduler's CPU a task", ""]
+    s.figures.append(Figure("campaign throughput, 2 workers / 1 worker (wall)", f3(d["speedup_wall"], "×"), "≥ 1.8×",
+                            verdict(d["speedup_wall"] >= d["target"]), "campaign"))
+    s.figures.append(Figure("… on two free cores (CPU-time bound)", f3(d["speedup_on_two_free_cores"], "×"),
+                            "(context)", "info", "campaign"))
     return s
 
 
@@ -602,7 +625,7 @@ def render_generic(title: str, d: Any) -> Section:
 
 RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
     "sim": render_sim, "bus": render_bus, "dora": render_dora, "logging": render_logging, "view": render_view,
-    "memory": render_memory, "batch": render_batch,
+    "memory": render_memory, "batch": render_batch, "campaign": render_campaign,
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {
@@ -618,6 +641,7 @@ EXPECTED: dict[str, list[tuple[str, str]]] = {
     "view": [("`shipsync view` on a 1-hour recording", "≥ 200×")],
     "memory": [("`shipsync sim` max RSS, 24 h vs 1 h", "flat (≤ +10 %)")],
     "batch": [("batch engine on paper, B ≥ 1000, per core vs the scalar engine", "≥ 50×")],
+    "campaign": [("campaign throughput, 2 workers / 1 worker (wall)", "≥ 1.8×")],
 }
 
 

@@ -72,10 +72,14 @@ def run(args: argparse.Namespace) -> int:
     results: list[tuple[str, list[Direction]]] = []
     with dask_client(args.scheduler, args.workers) as client:
         for label, scenario in cases:
+            name = label or sc.name
+
+            def step(k: int, n: int, name: str = name) -> None:
+                print(f"{name}: bisection step {k}/{n}")
+
             dirs = capability(client, scenario, crit, step_deg=args.step_deg, v_max=args.max_speed, tol=args.tol,
                               duration_s=args.duration, seed=args.seed, heading=heading,
-                              on_step=None if args.quiet else
-                              lambda k, n, label=label: print(f"{label or sc.name}: bisection step {k}/{n}"))
+                              on_step=None if args.quiet else step)
             results.append((label, dirs))
     rows: dict[str, list[Any]] = {"case": [], "rel_dir_deg": [], "current_dir_deg": [], "capability_m_s": [],
                                   "fails_at_m_s": [], "at_least": [], "runs": [], "heading_deg": []}

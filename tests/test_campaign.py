@@ -345,7 +345,7 @@ def test_capability_tiny(tmp_path: Path, dask_cluster: tuple[str, list[subproces
     assert all(0.0 <= v <= 2.0 for v in t["capability_m_s"])
     assert any(not a for a in t["at_least"])  # somewhere the current wins before 2 m/s
     assert (out / "capability.png").read_bytes()[:4] == b"\x89PNG"
-    assert (out / "capability.csv").read_text().startswith('"rel_dir_deg"')
+    assert (out / "capability.csv").read_text().startswith('"case","rel_dir_deg"')
     assert _cli(*args[:-3], "--out", str(tmp_path / "cap2"), "--quiet").returncode == 0
     assert pq.read_table(tmp_path / "cap2" / "capability.parquet").to_pydict() == t  # same call, same polar
     assert _cli("capability", "faults", "--criterion", "max_error_xy_m <", "--out", str(out)).returncode == 2

@@ -103,8 +103,10 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             client.close()
         return
     n = workers or os.cpu_count() or 1
+    # no dashboard; the scheduler's small HTTP server on a free port (by default it wants 8787, and warns
+    # when another cluster has it)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, scheduler_kwargs={"dashboard": False}, silence_logs=40)
+                           dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False}, silence_logs=40)
     client = Client(cluster)
     try:
         yield client

@@ -295,9 +295,26 @@ def test_up_web_serves_the_run_after_it_ends_until_ctrl_c(free_port: object, tmp
             def drawn(png: bytes) -> bool:
                 return _near(png, COLORS["supply"]) > 200 and _near(png, COLORS["main"]) > 200
 
-            snap = snapshot(url, width=1600, height=1000, timeout=120, settle=3.0, until=drawn)
+            # opens fully: the viewer's own state says the sim_time timeline runs to the run's last stamp
+            # and the time cursor stands there (it follows the data until the end)
+            from shipsync.log.mcaplog import open_recording
+            from shipsync.viewer.snapshot import ViewerState
+
+            from shipsync.viewer.mapping import wanted
+
+            with open_recording(tmp_path / "o" / "run.mcap") as r:  # the last stamp of anything shown
+                end_ns = max(m.log_time_ns for m in r.messages(suffixes=wanted))
+            assert end_ns >= 5_000_000_000
+
+            def at_end(st: ViewerState) -> bool:
+                return st.at_end("sim_time", end_ns)
+
+            snap = snapshot(url, width=1600, height=1000, timeout=150, settle=3.0, until=drawn, until_state=at_end)
             (tmp_path / "after-the-run.png").write_bytes(snap.png)
             assert drawn(snap.png) and not snap.exceptions, snap.exceptions
+            assert snap.state is not None
+            st = ViewerState.parse(snap.state)
+            assert st.ranges["sim_time"][1] == end_ns and st.cursor == ("sim_time", end_ns), (st.ranges, st.cursor)
         assert time.monotonic() - t_end > 1.0 and proc.poll() is None
     finally:
         proc.send_signal(signal.SIGINT)

@@ -50,6 +50,14 @@ class Snapshot:
     exceptions: list[str] = field(default_factory=list)
     title: str = ""
     seconds: float = 0.0
+    state: bytes | None = None  # the web viewer's encoded viewer state (see :func:`viewer_state`)
+
+
+# the Rerun web viewer's page keeps its handle as ``window._handle``; ``viewer_state()`` is the encoded
+# state answer of its viewer-control API (recordings, their timelines' ranges, the time cursor)
+_STATE_JS = """(() => { const h = window._handle; if (!h || !h.viewer_state) return null;
+  const b = h.viewer_state(); let s = ''; for (let i = 0; i < b.length; i += 0x8000)
+  s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000)); return btoa(s); })()"""
 
 
 class _Pipe:
@@ -118,9 +126,11 @@ def _drawn(png: bytes) -> float:
 
 def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float = 60.0, settle: float = 3.0,
              min_drawn: float = 0.02, until: Callable[[bytes], bool] | None = None,
+             until_state: Callable[[ViewerState], bool] | None = None,
              chromium: str | None = None) -> Snapshot:
     """Load ``url``, wait until it has drawn at least ``min_drawn`` of its pixels (and, with ``until``,
-    until ``until(png)`` holds), then ``settle`` s more."""
+    until ``until(png)`` holds; with ``until_state``, until the Rerun viewer's own state satisfies it),
+    then ``settle`` s more. The viewer's state at the end is in ``Snapshot.state``."""
     exe = chromium or find_chromium()
     if exe is None:
         raise SnapshotError("no chromium on PATH (Debian: apt-get install chromium)")
@@ -156,6 +166,21 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
                       {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False}, session=sid)
             pipe.call("Page.navigate", {"url": url}, session=sid)
             png = b""
+
+            def state() -> bytes | None:
+                reply = pipe.call("Runtime.evaluate", {"expression": _STATE_JS, "returnByValue": True},
+                                  session=sid, timeout=max(10.0, deadline - time.monotonic()))
+                value = reply.get("result", {}).get("value")
+                return base64.b64decode(value) if isinstance(value, str) else None
+
+            def ready(png: bytes) -> bool:
+                if _drawn(png) < min_drawn or (until is not None and not until(png)):
+                    return False
+                if until_state is None:
+                    return True
+                raw = state()
+                return raw is not None and until_state(ViewerState.parse(raw))
+
             def shot() -> bytes:
                 # a software-rendered frame of a big recording can take long on a loaded machine
                 left = max(10.0, deadline - time.monotonic())
@@ -165,7 +190,7 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
             while time.monotonic() < deadline:
                 pipe.drain(1.0)
                 png = shot()
-                if _drawn(png) >= min_drawn and (until is None or until(png)):
+                if ready(png):
                     pipe.drain(settle)
                     png = shot()
                     break
@@ -174,7 +199,7 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
                 raise SnapshotError(f"page drew {what} in {timeout:.0f} s: {url}")
             # from the browser, not the page: a busy render loop must not block reading the title
             title = pipe.call("Target.getTargetInfo", {"targetId": page})["targetInfo"].get("title", "")
-            snap = Snapshot(png=png, title=title, seconds=time.monotonic() - t0)
+            snap = Snapshot(png=png, title=title, seconds=time.monotonic() - t0, state=state())
             for ev in pipe.events:
                 if ev.get("method") == "Runtime.consoleAPICalled":
                     args = ev["params"].get("args", [])
@@ -214,3 +239,64 @@ def cli(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(cli())
+
+
+
+def _int64(v: int) -> int:
+    return v - (1 << 64) if v >= 1 << 63 else v
+
+
+@dataclass
+class ViewerState:
+    """What the web viewer says it shows (its viewer-control state answer, read on the wire format):
+    the active recording, each timeline's time range and the time cursor, in the timeline's units
+    (ns for a duration timeline such as ``sim_time``)."""
+
+    raw: bytes
+    active: str = ""
+    ranges: dict[str, tuple[int, int]] = field(default_factory=dict)  # of the active recording
+    cursor: tuple[str, int] | None = None
+    views: list[str] = field(default_factory=list)
+
+    @classmethod
+    def parse(cls, raw: bytes) -> ViewerState:
+        # GetViewerStateResponse: active_store_id 2, recordings 3 (ViewerRecording: store_id 1,
+        # timelines 2 (ViewerTimeline: timeline 1 (name 1), time_range 3 (min 1, max 2)),
+        # current_time 3 (TimeCursor: timeline 1 (name 1), time 3 (value 1))), views 5 (name 3)
+        from shipsync.viewer.probe import fields
+
+        st = cls(raw)
+        recordings = []
+        for n, v in fields(raw):
+            if n == 2 and isinstance(v, bytes):
+                st.active = v.decode()
+            elif n == 3 and isinstance(v, bytes):
+                recordings.append(v)
+            elif n == 5 and isinstance(v, bytes):
+                st.views += [x.decode() for m, x in fields(v) if m == 3 and isinstance(x, bytes)]
+        for rec in recordings:
+            parts = list(fields(rec))
+            store = next((x.decode() for m, x in parts if m == 1 and isinstance(x, bytes)), "")
+            if st.active and store != st.active:
+                continue
+            for m, x in parts:
+                if m == 2 and isinstance(x, bytes):
+                    tl = dict(fields(x))
+                    name = dict(fields(tl[1])).get(1, b"") if isinstance(tl.get(1), bytes) else b""
+                    rng = dict(fields(tl[3])) if isinstance(tl.get(3), bytes) else None
+                    if isinstance(name, bytes) and rng is not None:
+                        st.ranges[name.decode()] = (_int64(int(rng.get(1, 0))), _int64(int(rng.get(2, 0))))
+                elif m == 3 and isinstance(x, bytes):
+                    cur = dict(fields(x))
+                    name = dict(fields(cur[1])).get(1, b"") if isinstance(cur.get(1), bytes) else b""
+                    t = dict(fields(cur[3])).get(1, 0) if isinstance(cur.get(3), bytes) else None
+                    if isinstance(name, bytes) and t is not None:
+                        st.cursor = (name.decode(), _int64(int(t)))
+            break
+        return st
+
+    def at_end(self, timeline: str, end_ns: int, tol_ns: int = 0) -> bool:
+        """The recording's ``timeline`` reaches ``end_ns`` and the time cursor is at its end."""
+        rng = self.ranges.get(timeline)
+        return (rng is not None and rng[1] >= end_ns - tol_ns and self.cursor is not None
+                and self.cursor[0] == timeline and self.cursor[1] >= rng[1] - tol_ns)

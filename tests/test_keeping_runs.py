@@ -298,9 +298,8 @@ def test_up_web_serves_the_run_after_it_ends_until_ctrl_c(free_port: object, tmp
             # opens fully: the viewer's own state says the sim_time timeline runs to the run's last stamp
             # and the time cursor stands there (it follows the data until the end)
             from shipsync.log.mcaplog import open_recording
-            from shipsync.viewer.snapshot import ViewerState
-
             from shipsync.viewer.mapping import wanted
+            from shipsync.viewer.snapshot import ViewerState
 
             with open_recording(tmp_path / "o" / "run.mcap") as r:  # the last stamp of anything shown
                 end_ns = max(m.log_time_ns for m in r.messages(suffixes=wanted))

@@ -30,7 +30,7 @@ def _mapped_paths(recording: Path) -> set[str]:
     with open_recording(recording) as rec:
         for m in rec.messages(suffixes=wanted):
             by_key[m.suffix].append(decode(m.kind, m.data))
-    mapper = Mapper(Station(load_scenario(SCENARIO).station_offset))
+    mapper = Mapper(Station.of(load_scenario(SCENARIO)))
     paths = {s.path for s in mapper.statics()}
     for suffix in sorted(by_key, key=lambda s: not s.startswith("state")):
         paths |= {r.path for r in mapper.add(suffix, by_key[suffix]) if len(r)}
@@ -63,7 +63,7 @@ def test_the_map_and_the_plots_are_there() -> None:
 
     views = _views(build_blueprint().root_container)
     spatial = {str(v.origin) for v in views if isinstance(v, rrb.Spatial2DView)}
-    assert spatial == {"/world", "/world/main/hull"}  # earth-fixed map and main-ship frame
+    assert spatial == {"/world", "/world/station"}  # earth-fixed map and the station's frame
     series = {str(v.origin) for v in views if isinstance(v, rrb.TimeSeriesView)}
     assert {"/errors", "/observer/errors", "/observer/velocity", "/observer/acceleration", "/thrust/supply",
             "/bus/health/rate_hz", "/bus/health/jitter_p99_ms", "/bus/health/latency_p99_ms", "/bus/drops"} <= series
@@ -81,4 +81,4 @@ def test_blueprint_file_reads_back(rerun_verify: Any, rrd_summary: Any, tmp_path
     assert rerun_verify(out).returncode == 0
     s = rrd_summary(out)
     assert s.blueprints == 1
-    assert {"Map: x north →, y east ↓ [m]", "Synchronization error e", "Bus: rate [Hz]"} <= s.view_names
+    assert {"Map: x north →, y east ↓ [m]", "Bus: received per sim second [Hz]"} <= s.view_names

@@ -151,10 +151,12 @@ def test_lockstep_run_with_viewer_save(blueprint_view_names: Any, mcap_messages:
     assert s.rows["/observer/velocity/estimated"] == counts["est"]
     assert s.rows["/thrust/supply/commanded"] == counts["cmd/supply"]
     assert s.rows["/errors/e"] == counts["state/main"]
-    assert s.rows["/events/mode"] >= 1
+    assert s.rows["/events/mode/synchronized"] == s.rows["/events/mode/breakaway"] >= 1  # lanes from t = 0
     for service in ("plant-main", "plant-supply", "sensor-main", "sensor-supply", "observer", "controller",
                     "helm", "clock"):
-        assert s.rows[f"/bus/health/rate_hz/{service}"] == counts[f"health/{service}"] > 0, service
+        assert s.rows[f"/bus/health/jitter_p99_ms/{service}"] == counts[f"health/{service}"] > 1, service
+        # the rate per sim second needs two reports
+        assert s.rows[f"/bus/health/rate_hz/{service}"] == counts[f"health/{service}"] - 1, service
     assert s.view_names == blueprint_view_names()
 
 
@@ -181,7 +183,7 @@ def test_bridge_fed_by_replay_stops_cleanly_on_sigterm(free_port: Callable[[], i
                          ("meas/main", "/world/main/measured"), ("est", "/world/main/estimate"),
                          ("cmd/supply", "/thrust/supply/saturated")):
         assert s.rows[path] == counts[suffix], path
-    assert s.rows["/bus/health/rate_hz/viewer"] >= 1  # its own health, heard back on the bus
+    assert s.rows["/bus/health/jitter_p99_ms/viewer"] >= 1  # its own health, heard back on the bus
 
 
 @pytest.mark.timeout(60)

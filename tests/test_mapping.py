@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,7 +159,11 @@ def test_modes_and_faults_are_events() -> None:
                           Mode(2.0, "controller", 3, 1, "stale est"), Mode(3.0, "controller", 4, 2)])
     rows += m.add("faults", [FaultEvent(2.5, "faults", 1, "meas/main", "drop", "p=0.3")])
     by = _rows_by_path(rows)
-    assert list(by["/events/mode"][1]["state"]) == ["synchronized", "degraded", "breakaway"]
+    # one lane per mode, each from the first mode message: "on" while in that mode
+    assert list(by["/events/mode/synchronized"][0]) == [0.0, 2.0, 3.0]
+    assert list(by["/events/mode/synchronized"][1]["state"]) == ["on", "off", "off"]
+    assert list(by["/events/mode/degraded"][1]["state"]) == ["off", "on", "off"]
+    assert list(by["/events/mode/breakaway"][1]["state"]) == ["off", "off", "on"]
     assert len(by["/errors/markers/mode"][0]) == 3
     texts = list(by["/events/log"][1]["text"])
     assert "mode synchronized → degraded: stale est" in texts
@@ -191,4 +196,29 @@ def test_statics_name_every_series() -> None:
         assert style.archetype == "SeriesLines"
         assert len(style.kwargs["names"]) == len(style.kwargs["colors"]) == 3, path
     assert by_path["/errors/e"].kwargs["names"] == ["e x [m]", "e y [m]", "e ψ [deg]"]
-    assert {"/world/main/hull", "/world/supply/hull", "/world/station", "/events/mode"} <= set(by_path)
+    assert {"/world/main/hull", "/world/supply/hull", "/world/station", "/events/mode/synchronized",
+            "/events/mode/degraded", "/events/mode/breakaway"} <= set(by_path)
+    # one label per place: the ghost estimate has none, the station's sits apart from the hulls'
+    assert "labels" not in by_path["/world/main/estimate"].kwargs
+    assert "labels" not in by_path["/world/station"].kwargs
+    assert by_path["/world/station/label"].kwargs["positions"][0][0] < -0.5 * 76.2
+
+
+def test_bus_rates_are_per_sim_second() -> None:
+    """Health's rate_hz is per wall second (thousands of Hz in lockstep); the view shows messages
+    received per sim second, from the received counts over the stamps."""
+    m = Mapper(None)
+    hs = [Health(float(t), "observer", t + 1, "observer", rate_hz=4000.0, received=30 * t) for t in range(4)]
+    by = _rows_by_path(m.add("health/observer", hs[:2]) + m.add("health/observer", hs[2:]))
+    t, f = by["/bus/health/rate_hz/observer"]
+    assert list(t) == [1.0, 2.0, 3.0] and list(f["scalars"]) == [30.0, 30.0, 30.0]
+
+
+def test_the_envelope_comes_with_the_scenario() -> None:
+    from shipsync.config.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "shared" / "scenarios" / "paper.toml")
+    by = {s.path: s for s in Mapper(Station.of(sc)).statics()}
+    radii = [float(np.hypot(*strip[0])) for strip in by["/world/main/hull/envelope"].kwargs["strips"]]
+    assert radii == pytest.approx([sc.safety.min_separation_m, sc.safety.breakaway_separation_m])
+    assert "/world/main/hull/envelope" not in {s.path for s in Mapper(Station(sc.station_offset)).statics()}

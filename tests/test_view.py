@@ -58,7 +58,7 @@ def test_view_saves_the_run_with_the_blueprint(blueprint_view_names: Any, mcap_m
     assert s.rows["/world/station"] == counts["state/main"]
     assert s.rows["/errors/e"] == counts["state/main"]
     assert s.rows["/world/main/estimate"] == counts["est"]
-    assert {"/world/main/hull", "/world/station", "/events/mode"} <= s.static
+    assert {"/world/main/hull", "/world/station", "/events/mode/degraded", "/world/main/hull/envelope"} <= s.static
     # poses and (in lockstep) clock messages are not shown
     assert not any(p.startswith(("/pose", "/clock")) for p in s.rows)
 

@@ -13,10 +13,15 @@ or $WAYLAND_DISPLAY), else save.
 
 Time: ``sim_time`` from the message stamps; ``wall_time`` is when the bridge received the data (sim
 data is never placed by wall clock). The zenoh callbacks only queue; one thread decodes, maps with
-:class:`shipsync.viewer.mapping.Mapper` (the same mapping as ``shipsync view``) and sends each batch (at most
-``--batch-ms`` of arrivals, default 250 ms) column-wise. Row by row (``log``) costs about 0.1 ms a row
-(``benchmarks/bench_view.py``), a lockstep run far faster than real time would outrun it; and every
-batch is one chunk per entity, so a browser showing the run is not drowned in tiny chunks.
+:class:`shipsync.viewer.mapping.Mapper` (the same mapping as ``shipsync view``) and sends column-wise
+(``send_columns``): row by row (``log``) costs about 0.1 ms a row (``benchmarks/bench_view.py``), and a
+lockstep run far faster than real time would outrun it.
+
+Chunks: a viewer pays per chunk, so rows wait in :class:`Columns`, one column set per entity, and each
+entity goes out as one chunk when its oldest row has waited its hold: ``--batch-ms`` (default 250 ms)
+for what moves on screen (map, errors, thrust, modes), three times that, at most 0.75 s, for the bus
+health and drops, tens of entities that change once a sim second. A row reaches the viewer at most
+the hold after it arrived, plus the time to send (``benchmarks/bench_live.py`` measures put → sink).
 SIGINT/SIGTERM: stop subscribing, map what is queued, flush the .rrd, exit 0.
 """
 
@@ -77,6 +82,56 @@ class BridgeOptions:
     rrd_name: str = "run.rrd"  # save mode; a restarted bridge (--segment N) saves run-N.rrd
 
 
+SLOW_PREFIXES = ("/bus/",)  # entities held longer (health and drops: many of them, slow)
+
+
+class Columns:
+    """Rows waiting to be sent, per entity: :meth:`add` appends, :meth:`due` takes every entity whose
+    oldest waiting row arrived at least its hold ago (all of them with ``flush_all``), concatenated
+    into one :class:`~shipsync.viewer.mapping.Rows` per entity (one chunk)."""
+
+    def __init__(self, hold_s: float, slow_hold_s: float) -> None:
+        self.hold_s, self.slow_hold_s = hold_s, slow_hold_s
+        self.waiting: dict[str, tuple[float, list[Any]]] = {}
+
+    def add(self, rows: list[Any], now: float) -> None:
+        for r in rows:
+            if not len(r):
+                continue
+            self.waiting.setdefault(r.path, (now, []))[1].append(r)
+
+    def due(self, now: float, *, flush_all: bool = False) -> list[Any]:
+        out = []
+        for path, (since, parts) in list(self.waiting.items()):
+            hold = self.slow_hold_s if path.startswith(SLOW_PREFIXES) else self.hold_s
+            if flush_all or now - since >= hold:
+                del self.waiting[path]
+                out.append(_concat(parts))
+        return out
+
+    def next_due(self) -> float | None:
+        """When the next entity falls due (monotonic s), None when nothing waits."""
+        return min((since + (self.slow_hold_s if p.startswith(SLOW_PREFIXES) else self.hold_s)
+                    for p, (since, _) in self.waiting.items()), default=None)
+
+
+def _concat(parts: list[Any]) -> Any:
+    """Rows of one entity, several batches → one Rows (time order is the viewer's business: it sorts)."""
+    import numpy as np
+
+    first = parts[0]
+    if len(parts) == 1:
+        return first
+    fields = {}
+    for k, v in first.fields.items():
+        vs = [p.fields[k] for p in parts]
+        if isinstance(v, list):
+            fields[k] = [x for part in vs for x in part]
+        else:
+            fields[k] = np.concatenate([np.asarray(x) for x in vs])
+    return type(first)(first.path, first.archetype, np.concatenate([p.t for p in parts]), fields, first.width)
+
+
 @dataclass
 class Counts:
     received: int = 0
@@ -93,27 +148,33 @@ def _station(scenario: Path | None) -> Any:
     from shipsync.config.scenario import load_scenario
     from shipsync.viewer.mapping import Station
 
-    return Station(load_scenario(scenario).station_offset)
+    return Station.of(load_scenario(scenario))
 
 
 class Bridge:
     """Received samples → Rerun. Separate from the zenoh session so it can be driven directly."""
 
-    def __init__(self, rec: Any, station: Any) -> None:
+    def __init__(self, rec: Any, station: Any, *, hold_s: float = 0.25, slow_hold_s: float = 0.75) -> None:
         from shipsync.viewer.mapping import Mapper
 
         self.rec = rec
         self.mapper = Mapper(station)
         self.counts = Counts()
+        self.columns = Columns(hold_s, slow_hold_s)
+        self._wall: list[tuple[float, int]] = []  # (sim stamp, arrival ns) of the rows waiting, for wall_time
         if rec is not None:
             from shipsync.viewer import rr_out
 
             rr_out.log_statics(rec, self.mapper.statics())
 
-    def process(self, received: list[Any]) -> int:
-        """Map and send one batch of :class:`shipsync.runtime.bus.Received` (arrival order). Returns rows sent."""
-        from shipsync.viewer import rr_out
+    def process(self, received: list[Any], *, now: float | None = None, flush_all: bool = False) -> int:
+        """Map one batch of :class:`shipsync.runtime.bus.Received` (arrival order) and send every entity
+        that is due (all of them with ``flush_all``). Returns rows sent."""
+        self.map(received, time.monotonic() if now is None else now)
+        return self.flush(now, flush_all=flush_all)
 
+    def map(self, received: list[Any], now: float) -> None:
+        """Map a batch that began arriving at ``now`` (monotonic s); its rows wait in :attr:`columns`."""
         by_key: dict[str, list[Any]] = defaultdict(list)
         stamps, arrivals = [], []
         for r in received:
@@ -126,24 +187,38 @@ class Bridge:
             stamps.append(r.msg.stamp)
             arrivals.append(r.arrival_ns)
         if not stamps:
-            return 0
+            return
         self.counts.last_stamp = max(self.counts.last_stamp, max(stamps))
         self.counts.batches += 1
         if self.rec is None:
+            return
+        self._wall += zip(stamps, arrivals, strict=True)
+        for suffix, msgs in by_key.items():
+            self.columns.add(self.mapper.add(suffix, msgs), now)
+
+    def flush(self, now: float | None = None, *, flush_all: bool = False) -> int:
+        """Send every entity that is due, one chunk each. Returns rows sent."""
+        if self.rec is None:
+            return 0
+        rows = self.columns.due(time.monotonic() if now is None else now, flush_all=flush_all)
+        if not rows:
             return 0
         import numpy as np
+        from shipsync.viewer import rr_out
 
-        # wall_time of a row: when the data for that sim time arrived (interpolated within the batch)
-        order = np.argsort(stamps, kind="stable")
-        xs = np.asarray(stamps, dtype=np.float64)[order]
-        ys = np.asarray(arrivals, dtype=np.float64)[order]
+        # wall_time of a row: when the data for that sim time arrived (interpolated over what arrived)
+        pairs = sorted(self._wall)
+        xs = np.fromiter((p[0] for p in pairs), dtype=np.float64, count=len(pairs))
+        ys = np.fromiter((p[1] for p in pairs), dtype=np.float64, count=len(pairs))
+        if not self.columns.waiting:
+            self._wall = []
+        elif len(self._wall) > 100_000:  # long holds never happen (≤ 1 s), but keep it bounded
+            self._wall = self._wall[-50_000:]
 
         def wall_of(t: np.ndarray) -> np.ndarray:
             return np.interp(t, xs, ys).astype(np.int64)
 
-        n = 0
-        for suffix, msgs in by_key.items():
-            n += rr_out.send_rows(self.rec, self.mapper.add(suffix, msgs), wall_of=wall_of)
+        n = rr_out.send_rows(self.rec, rows, wall_of=wall_of)
         self.counts.rows += n
         return n
 
@@ -194,7 +269,8 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
                                      also_save=opts.out / "run.rrd" if opts.viewer in ("web", "spawn") else None)
             except (ViewerError, OSError) as exc:
                 raise UserError(f"--viewer {opts.viewer}: {exc}") from None
-        bridge = Bridge(rec, _station(opts.scenario))
+        bridge = Bridge(rec, _station(opts.scenario), hold_s=opts.batch_ms / 1000.0,
+                        slow_hold_s=min(0.75, 3 * opts.batch_ms / 1000.0))
         if on_ready is not None:
             on_ready(sink)
         try:
@@ -205,6 +281,7 @@ def main(bus: BusOptions, opts: BridgeOptions, *, stop: StopFlag | None = None,
                 _say(f"undeclaring the subscribers took over {TEARDOWN_S:g} s; showing what arrived")
             while batch := _drain(reader, 1 << 16):
                 bridge.process(batch)
+            bridge.flush(flush_all=True)
     finally:
         if rec is not None:
             # bounded: a viewer that stopped reading must not keep the bridge from exiting
@@ -230,7 +307,8 @@ def _loop(bridge: Bridge, reader: Reader, writer: Writer, stop: StopFlag, opts: 
             first = None
         if first is not None and first[1] is not None:
             # collect for up to one batch window, then take whatever else is queued
-            deadline = time.monotonic() + batch_s
+            t_first = time.monotonic()  # the batch's rows have waited since about now
+            deadline = t_first + batch_s
             items = [reader.decode(*first)]
             while not stop and (left := deadline - time.monotonic()) > 0:
                 try:
@@ -240,7 +318,10 @@ def _loop(bridge: Bridge, reader: Reader, writer: Writer, stop: StopFlag, opts: 
                 if item[1] is not None:
                     items.append(reader.decode(*item))
             items += _drain(reader, 1 << 16)
-            bridge.process(items)
+            bridge.map(items, t_first)
+            bridge.flush()
+        else:
+            bridge.flush()  # quiet: what waits still goes out on time
         now = time.monotonic()
         if now >= next_health:
             next_health += period * max(1, int((now - next_health) / period) + 1)
@@ -270,8 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect-grpc", default=None, metavar="URL",
                    help="web mode: stream to this Rerun server (rerun+http://…/proxy) instead of starting one")
     p.add_argument("--batch-ms", type=float, default=250.0, metavar="MS",
-                   help="longest a message waits before it is sent to the viewer (default 250: every batch "
-                        "is one chunk per entity, and a web viewer pays per chunk)")
+                   help="longest a row of the map and the plots waits before it is sent to the viewer (default "
+                        "250; the bus health waits 3×, at most 0.75 s): one chunk per entity each time, and a web "
+                        "viewer pays per chunk")
     p.add_argument("--segment", type=int, default=0, metavar="N",
                    help="a restarted bridge: save DIR/run-N.rrd instead of DIR/run.rrd (default 0)")
     add_bus_arguments(p)

@@ -12,7 +12,11 @@ Entity tree (every time on the ``sim_time`` timeline, from message stamps)::
     /world/{main,supply}/trail        Points2D: true positions
     /world/{main,supply}/measured     Points2D: sensor measurements
     /world/station                    outline + Transform3D: the supply ship's station (offset target)
+    /world/station/label              its name, astern of it (the supply ship's sits amidships)
     /world/main/estimate              ghost outline + Transform3D: the main ship pose the observer implies
+                                      (no label of its own: it would lie on the main ship's)
+    /world/main/hull/envelope         circles of the safety limit and the breakaway separation
+                                      around the main ship (static, with the scenario)
     /errors/e                         true synchronization error η_s − station (needs the offset)
     /errors/e_measured                e as the observer measured it (Estimate.e)
     /errors/markers/{fault,mode}      markers in the error plot where faults / mode changes happen
@@ -22,8 +26,12 @@ Entity tree (every time on the ``sim_time`` timeline, from message stamps)::
 
 Every time series entity above holds three series, one row of three scalars per stamp: x [m], y [m],
 ψ [deg] (thrust: surge, sway [kN], yaw [kN·m]); :func:`statics` names and colours them.
-    /events/mode                      StateChange; /events/log TextLog (mode changes, faults)
-    /bus/health/{metric}/{service}    from Health; /bus/drops/{key}: sequence gaps seen downstream
+    /events/mode/{synchronized,degraded,breakaway}   StateChange lanes, one per mode, from the first
+                                      mode message (t = 0): "on" while in that mode, else "off"
+    /events/log                       TextLog (mode changes, faults)
+    /bus/health/{metric}/{service}    from Health (rate_hz: messages received per *sim* second, from
+                                      the received counts and stamps, so lockstep and real time read
+                                      alike); /bus/drops/{key}: sequence gaps seen downstream
 
 Map frame: NED as is, x (north) along the 2D view's x axis, y (east) along its y axis, which Rerun
 draws downwards: the north-up chart turned 90° clockwise. Heading ψ (clockwise from north) is then
@@ -137,10 +145,18 @@ def _scalar_rows(path: str, t: np.ndarray, v: np.ndarray) -> list[Rows]:
 # --------------------------------------------------------------------------------------------
 
 class Station:
-    """The true station from the scenario's offset (``shipsync.ship.offset.Offset``), vectorized over rows."""
+    """The true station from the scenario's offset (``shipsync.ship.offset.Offset``), vectorized over rows;
+    with the scenario's safety separations [m], the envelope drawn around the main ship."""
 
-    def __init__(self, offset: Any) -> None:
+    def __init__(self, offset: Any, envelope: tuple[float, float] | None = None) -> None:
         self.offset = offset
+        self.envelope = envelope  # (safety limit, breakaway separation), centre to centre
+
+    @classmethod
+    def of(cls, scenario: Any) -> Station:
+        """From a loaded :class:`shipsync.config.scenario.Scenario`."""
+        sf = scenario.safety
+        return cls(scenario.station_offset, (sf.min_separation_m, sf.breakaway_separation_m))
 
     def of_main(self, t: np.ndarray, eta_m: np.ndarray) -> np.ndarray:
         st = self.offset.station
@@ -297,13 +313,16 @@ class Mapper:
         self._diff = _Diff()
         self._gaps: dict[str, _Gaps] = {}
         self._mode: int | None = None
+        self._received: dict[str, tuple[float, int]] = {}  # per service: (stamp, received) of its last Health
         self.ignored = 0
 
     # ---------------------------------------------------------------- statics
     def statics(self) -> list[Static]:
         out = statics()
         if self.station is None:  # without the offset these would sit, unmoved, at the origin
-            out = [s for s in out if s.path not in ("/world/station", "/world/main/estimate")]
+            out = [s for s in out if not s.path.startswith(("/world/station", "/world/main/estimate"))]
+        elif self.station.envelope is not None:
+            out += envelope_statics(*self.station.envelope)
         return out
 
     # ---------------------------------------------------------------- feeding
@@ -420,8 +439,10 @@ class Mapper:
         if not t:
             return []
         ta = np.array(t, dtype=np.float64)
+        lanes = [Rows(f"/events/mode/{lane}", "StateChange", ta,
+                      {"state": ["on" if n == lane else "off" for n in names]}) for lane in MODE_COLORS]
         return [
-            Rows("/events/mode", "StateChange", ta, {"state": names}),
+            *lanes,
             Rows("/events/log", "TextLog", ta, {"text": texts, "level": levels}),
             Rows("/errors/markers/mode", "Scalars", ta, {"scalars": np.zeros(len(ta))}),
         ]
@@ -437,8 +458,23 @@ class Mapper:
     def _health(self, suffix: str, msgs: Sequence[Any]) -> list[Rows]:
         service = _path_part(suffix.split("/", 1)[1] if "/" in suffix else msgs[0].service)
         t = _col(msgs, "stamp")
-        return [Rows(f"/bus/health/{m}/{service}", "Scalars", t, {"scalars": _col(msgs, m)})
-                for m in HEALTH_METRICS]
+        out = [Rows(f"/bus/health/{m}/{service}", "Scalars", t, {"scalars": _col(msgs, m)})
+               for m in HEALTH_METRICS if m != "rate_hz"]
+        # the rate in sim time: messages received between two health reports over their stamps (the
+        # services' own rate_hz is per wall second, thousands of Hz in a lockstep run)
+        rt, rate = [], []
+        last = self._received.get(service)
+        for m in msgs:
+            if last is not None and m.stamp > last[0] and m.received >= last[1]:
+                rt.append(m.stamp)
+                rate.append((m.received - last[1]) / (m.stamp - last[0]))
+            if last is None or m.stamp > last[0]:
+                last = (m.stamp, m.received)
+        if last is not None:
+            self._received[service] = last
+        if rt:
+            out.append(Rows(f"/bus/health/rate_hz/{service}", "Scalars", np.asarray(rt), {"scalars": np.asarray(rate)}))
+        return out
 
 
 _HANDLERS = {
@@ -475,11 +511,13 @@ def statics() -> list[Static]:
                           {"colors": [COLORS[f"measured_{ship}"]], "radii": [1.2], "draw_order": 20.0}))
     out.append(Static("/world/station", "LineStrips2D",
                       {"strips": [hull, np.array([[-6.0, 0.0], [6.0, 0.0]]), np.array([[0.0, -6.0], [0.0, 6.0]])],
-                       "colors": [(*COLORS["station"], 150)], "radii": [0.4], "labels": ["station", "", ""],
-                       "draw_order": 15.0}))
+                       "colors": [(*COLORS["station"], 150)], "radii": [0.4], "draw_order": 15.0}))
+    # on station the supply ship's label (amidships) would lie on the station's: this one sits astern
+    out.append(Static("/world/station/label", "Points2D",
+                      {"positions": [(-0.5 * HULL_LENGTH_M - 12.0, 0.0)], "colors": [COLORS["station"]],
+                       "radii": [0.1], "labels": ["station"], "show_labels": True, "draw_order": 15.0}))
     out.append(Static("/world/main/estimate", "LineStrips2D",
-                      {"strips": [hull], "colors": [(*COLORS["estimate"], 140)], "radii": [0.5],
-                       "labels": ["main (estimated)"], "draw_order": 25.0}))
+                      {"strips": [hull], "colors": [(*COLORS["estimate"], 140)], "radii": [0.5], "draw_order": 25.0}))
     units = {"x": "m", "y": "m", "ψ": "deg"}
     axis_c = [AXIS_COLORS[a] for a in AXES]
     labels = ("x", "y", "ψ")
@@ -506,7 +544,30 @@ def statics() -> list[Static]:
     out.append(Static("/errors/markers/mode", "SeriesPoints",
                       {"colors": [(240, 180, 40)], "markers": ["diamond"], "marker_sizes": [7.0],
                        "names": ["mode change"]}))
-    out.append(Static("/events/mode", "StateConfiguration",
-                      {"values": list(MODE_COLORS), "labels": list(MODE_COLORS),
-                       "colors": list(MODE_COLORS.values())}))
+    for lane, c in MODE_COLORS.items():
+        out.append(Static(f"/events/mode/{lane}", "StateConfiguration",
+                          {"values": ["on", "off"], "labels": [lane.upper(), " "],
+                           "colors": [c, (90, 90, 90, 60)]}))
     return out
+
+
+def envelope_statics(limit_m: float, breakaway_m: float) -> list[Static]:
+    """The safety envelope around the main ship (in its frame): the limit and the breakaway separation
+    as circles, named on the port bow and the port quarter, clear of each other and of the ships' labels."""
+    a = np.linspace(0.0, 2.0 * math.pi, 97)
+
+    def circle(r: float) -> np.ndarray:
+        return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+    red, amber = (230, 60, 60), (240, 180, 40)
+    return [
+        Static("/world/main/hull/envelope", "LineStrips2D",
+               {"strips": [circle(limit_m), circle(breakaway_m)], "colors": [(*red, 170), (*amber, 150)],
+                "radii": [0.35], "draw_order": 5.0}),
+        Static("/world/main/hull/envelope/labels", "Points2D",
+               {"positions": [(limit_m * math.cos(-0.25 * math.pi), limit_m * math.sin(-0.25 * math.pi)),
+                              (breakaway_m * math.cos(-0.75 * math.pi), breakaway_m * math.sin(-0.75 * math.pi))],
+                "colors": [red, amber], "radii": [0.1],
+                "labels": [f"safety limit {limit_m:g} m", f"breakaway {breakaway_m:g} m"], "show_labels": True,
+                "draw_order": 5.0}),
+    ]

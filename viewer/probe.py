@@ -4,8 +4,10 @@
 The live view's latency, observed from outside the bridge: this process subscribes to the server's
 ``MessageProxyService/ReadMessages`` stream (the call the web and native viewers make), stamps every
 message with the wall clock on arrival, decodes its Arrow payload and writes one JSON line per data
-chunk: ``{"arrival_ns", "entity", "rows", "bytes", "sim_max_s", "sim_min_s"}`` (``sim_*`` from the
-``sim_time`` column, absent for static chunks). Joined with the run's MCAP, where ``publish_time`` is
+chunk: ``{"arrival_ns", "entity", "rows", "bytes", "sim_max_s", "sim_min_s", "wall_max_ns"}`` (``sim_*``
+from the ``sim_time`` column, absent for static chunks; ``wall_max_ns`` the newest ``wall_time`` of the
+chunk, which the live bridge stamps with each message's arrival at its subscriber: arrival minus it is
+how far the bridge is behind). Joined with the run's MCAP, where ``publish_time`` is
 the wall clock of each message's put (:func:`latencies`), that gives put → visible at the sink, per
 row (``benchmarks/bench_live.py``, ``tests/test_live_latency.py``).
 
@@ -82,12 +84,13 @@ class Arrival:
     bytes: int
     sim_min_s: float | None = None
     sim_max_s: float | None = None
+    wall_max_ns: int | None = None
 
     def as_json(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if v is not None}
 
 
-def decode(response: bytes, arrival_ns: int, timeline: str = "sim_time") -> Arrival | None:
+def decode(response: bytes, arrival_ns: int, timeline: str = "sim_time", wall: str = "wall_time") -> Arrival | None:
     """One ``ReadMessagesResponse`` → its data chunk (None for store infos and blueprint commands)."""
     import pyarrow as pa
 
@@ -114,6 +117,8 @@ def decode(response: bytes, arrival_ns: int, timeline: str = "sim_time") -> Arri
     if timeline in table.column_names and table.num_rows:
         t = table.column(timeline).cast(pa.int64()).to_numpy(zero_copy_only=False)
         out.sim_min_s, out.sim_max_s = float(t.min()) / 1e9, float(t.max()) / 1e9
+    if wall in table.column_names and table.num_rows:
+        out.wall_max_ns = int(table.column(wall).cast(pa.int64()).to_numpy(zero_copy_only=False).max())
     return out
 
 
@@ -186,6 +191,14 @@ def latencies(arrivals: list[dict[str, Any]], mcap: Path, entity: str = "/world/
         i = int(np.clip(np.searchsorted(t, a["sim_max_s"] - 1e-6), 0, len(t) - 1))
         out.append((a["arrival_ns"] - int(wall[i])) / 1e9)
     return np.asarray(out, dtype=np.float64)
+
+
+def bridge_lags(arrivals: list[dict[str, Any]], prefix: str = "/world/") -> Any:
+    """Arrival at the sink minus the bridge's receipt of the newest row [s], per chunk under ``prefix``."""
+    import numpy as np
+
+    return np.asarray([(a["arrival_ns"] - a["wall_max_ns"]) / 1e9 for a in arrivals
+                       if "wall_max_ns" in a and a["entity"].startswith(prefix)], dtype=np.float64)
 
 
 def cli(argv: list[str] | None = None) -> int:

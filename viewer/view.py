@@ -45,7 +45,7 @@ def _station_from(recording: Any, scenario: Path | None) -> tuple[Any, str]:
     from shipsync.viewer.mapping import Station
 
     if scenario is not None:
-        return Station(load_scenario(scenario).station_offset), str(scenario)
+        return Station.of(load_scenario(scenario)), str(scenario)
     text = recording.scenario_text
     named = recording.run.get("scenario_path", "")
     if named and Path(named).is_file():
@@ -54,13 +54,13 @@ def _station_from(recording: Any, scenario: Path | None) -> tuple[Any, str]:
         except ScenarioError:
             sc = None
         if sc is not None and (not text or sc.text == text):
-            return Station(sc.station_offset), named
+            return Station.of(sc), named
     if text:
         with tempfile.TemporaryDirectory(prefix="shipsync-view-") as tmp:
             path = Path(tmp) / "scenario.toml"
             path.write_text(text, encoding="utf-8")
             try:
-                return Station(load_scenario(path).station_offset), "the recording's attachment"
+                return Station.of(load_scenario(path)), "the recording's attachment"
             except ScenarioError as exc:
                 return None, f"the recording's scenario does not load ({exc})"
     return None, "no scenario in the recording"

@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-fast bench lint venv clean
+.PHONY: run test test-fast bench lint venv clean screenshots
 
 venv: $(STAMP)
 
@@ -40,3 +40,7 @@ lint: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs
+
+# docs/screenshots/: the web viewer on a recording and on a live run, in headless Chromium (a few minutes)
+screenshots: $(STAMP)
+	$(PY) -m benchmarks.screenshots

@@ -11,7 +11,9 @@ to the launcher's Rerun gRPC server the way a viewer is. Measured:
   ``publish_time`` of that stamp, within a millisecond of the put): p50 / p99 / max. Target < 1 s.
 - **ingest vs bus**: the messages the bridge received per second (its own ``health/viewer``) against
   the messages put on the keys it subscribes to (counted in the MCAP), and whether it received all.
-- **chunks**: data chunks per second at the sink, and rows per chunk.
+- **bridge lag**: for every data chunk, its arrival at the sink minus the bridge's receipt of its
+  newest row (the ``wall_time`` the bridge stamps): how far the bridge itself is behind.
+- **chunks**: data chunks per second at the sink (by top-level entity), and rows per chunk.
 - with ``--browser``: headless Chromium on the web viewer, polling the viewer's own state once a
   second; latency = now − put of the newest sim time the viewer has. Rendering in software on the
   same cores, this loads the machine it measures.
@@ -66,7 +68,7 @@ def _browser(url: str, stop: threading.Event, samples: list[tuple[int, int]]) ->
 
 def one_run(speed: float, duration: float | None, tmp: Path, browser: bool) -> dict[str, Any]:
     from shipsync.log.mcaplog import open_recording
-    from shipsync.viewer.probe import latencies, put_times, read_arrivals, watch
+    from shipsync.viewer.probe import bridge_lags, latencies, put_times, read_arrivals, watch
     from shipsync.wire.contract import decode
 
     out = tmp / f"speed-{speed:g}"
@@ -113,6 +115,12 @@ def one_run(speed: float, duration: float | None, tmp: Path, browser: bool) -> d
     a = read_arrivals(arrivals)
     mcap = out / "run.mcap"
     lat = latencies(a, mcap).tolist()
+    lag = bridge_lags(a, "/").tolist()
+    groups: dict[str, int] = {}
+    for x in a:
+        if "sim_max_s" in x:
+            g = "/" + x["entity"].strip("/").split("/")[0]
+            groups[g] = groups.get(g, 0) + 1
     data = [x for x in a if "sim_max_s" in x]
     span_s = (data[-1]["arrival_ns"] - data[0]["arrival_ns"]) / 1e9 if len(data) > 1 else float("nan")
     # the bus: what was put on the keys the bridge subscribes to (the logger heard all of it)
@@ -131,6 +139,9 @@ def one_run(speed: float, duration: float | None, tmp: Path, browser: bool) -> d
         "sink_latency_s": {"n": len(lat), "p50": percentile(lat, 50), "p99": percentile(lat, 99),
                            "max": max(lat) if lat else None},
         "meets_target": bool(lat) and max(lat) < 1.0,
+        "bridge_lag_s": {"n": len(lag), "p50": percentile(lag, 50), "p99": percentile(lag, 99),
+                         "max": max(lag) if lag else None},
+        "chunks_by_group": groups,
         "bus_msgs_per_s": round(shown / run_wall_s, 1),
         "chunks_per_s": round(len(data) / span_s, 1), "rows_per_chunk": round(sum(x["rows"] for x in data)
                                                                               / max(len(data), 1), 1),

@@ -48,6 +48,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("dora", "bench_dora", "The peer: dora-rs, and start-up", 900),
     Bench("logging", "bench_logging", "Logging and replay", 600),
     Bench("view", "bench_view", "Viewing a recording", 600),
+    Bench("live", "bench_live", "The live view keeps up", 900),
     Bench("memory", "bench_memory", "Memory against run length", 1200),
     Bench("batch", "bench_batch", "Campaign throughput: the batch engine", 1500),
 )
@@ -562,6 +563,29 @@ def render_view(d: dict[str, Any]) -> Section:
     return s
 
 
+def render_live(d: dict[str, Any]) -> Section:
+    s = Section("The live view keeps up")
+    s.body += [f"`{d['command']}` (load at start {d.get('load_at_start')}): put → visible at the Rerun gRPC server "
+               "(a second process reading it as a viewer does), per chunk of the main hull; bridge lag = sink "
+               "arrival − the bridge's receipt of the newest row.", ""]
+    rows = []
+    for r in d["runs"]:
+        lat, lag = r["sink_latency_s"], r.get("bridge_lag_s", {})
+        rows.append([f"{f3(r['speed'])}× ({f3(r['sim_s'], 's')} sim in {f3(r['wall_s'], 's')})",
+                     f"{f3(lat['p50'], 's')} / {f3(lat['p99'], 's')} / {f3(lat['max'], 's')}",
+                     f"{f3(lag.get('p50'), 's')} / {f3(lag.get('max'), 's')}",
+                     f"{f3(r.get('bridge_msgs_per_s'))} of {f3(r['bus_msgs_per_s'])} "
+                     f"({r.get('bridge_received_of_bus')})",
+                     f"{f3(r['chunks_per_s'])} ({f3(r['rows_per_chunk'])} rows each)"])
+    s.body += table(["speed", "put → sink p50 / p99 / max", "bridge lag p50 / max", "bridge msg/s of bus msg/s",
+                     "chunks/s at the sink"], rows)
+    for r in d["runs"]:
+        mx = num(r["sink_latency_s"].get("max"))
+        s.figures.append(Figure(f"live view at {f3(r['speed'])}×, put → sink max", f3(mx, "s"), "< 1 s",
+                                verdict(None if mx is None else mx < 1.0), "live"))
+    return s
+
+
 def render_memory(d: dict[str, Any]) -> Section:
     s = Section("Memory against run length")
     runs = d["runs"]
@@ -602,7 +626,7 @@ def render_generic(title: str, d: Any) -> Section:
 
 RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
     "sim": render_sim, "bus": render_bus, "dora": render_dora, "logging": render_logging, "view": render_view,
-    "memory": render_memory, "batch": render_batch,
+    "memory": render_memory, "batch": render_batch, "live": render_live,
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {
@@ -616,6 +640,7 @@ EXPECTED: dict[str, list[tuple[str, str]]] = {
     "logging": [("logger throughput, loss", "≥ 100,000 msg/s, zero loss"),
                 ("`info` / `replay --rate 0` on a 1-hour recording", "≥ 500×")],
     "view": [("`shipsync view` on a 1-hour recording", "≥ 200×")],
+    "live": [("live view, put → sink, at 10× and 1×", "< 1 s")],
     "memory": [("`shipsync sim` max RSS, 24 h vs 1 h", "flat (≤ +10 %)")],
     "batch": [("batch engine on paper, B ≥ 1000, per core vs the scalar engine", "≥ 50×")],
 }

@@ -51,7 +51,8 @@ def test_every_view_shows_data_from_a_run(sim_recording: Any, tmp_path: Path) ->
     for v in views:
         origin = str(v.origin)
         contents = v.contents if isinstance(v.contents, list) else [v.contents]
-        prefixes = [c.replace("$origin", origin).removesuffix("/**") for c in map(str, contents)]
+        prefixes = [c.removeprefix("+ ").replace("$origin", origin).removesuffix("/**") for c in map(str, contents)
+                    if not c.startswith("- ")]
         if any(p.startswith(from_services) for p in prefixes):
             continue
         assert any(p == pre or p.startswith(pre + "/") for p in paths for pre in prefixes), (v.name, prefixes)

@@ -20,6 +20,7 @@ from typing import Any
 from shipsync.viewer.rr_out import TIMELINE
 
 TRAIL_PATHS = ("/world/main/trail", "/world/supply/trail")
+ENVELOPE = "/world/main/hull/envelope"
 MEASURED_PATHS = ("/world/main/measured", "/world/supply/measured")
 MEASURED_WINDOW_S = 30.0
 ALONGSIDE_TRAIL_S = 120.0
@@ -57,7 +58,9 @@ def build_blueprint() -> Any:
     alongside_overrides |= {p: since(MEASURED_WINDOW_S) for p in MEASURED_PATHS}
 
     world = rrb.Vertical(
-        rrb.Spatial2DView(name="Map: x north →, y east ↓ [m]", origin="/world", contents="/world/**",
+        # the envelope belongs to the alongside view: at the map's scale its circles and names are clutter
+        rrb.Spatial2DView(name="Map: x north →, y east ↓ [m]", origin="/world",
+                          contents=["+ /world/**", f"- {ENVELOPE}/**"],
                           overrides=map_overrides),
         rrb.Spatial2DView(name="Alongside: station frame [m], safety envelope", origin="/world/station",
                           contents="/world/**", overrides=alongside_overrides,

@@ -122,7 +122,7 @@ def _concat(parts: list[Any]) -> Any:
     first = parts[0]
     if len(parts) == 1:
         return first
-    fields = {}
+    fields: dict[str, Any] = {}
     for k, v in first.fields.items():
         vs = [p.fields[k] for p in parts]
         if isinstance(v, list):

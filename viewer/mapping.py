@@ -547,7 +547,7 @@ def statics() -> list[Static]:
     for lane, c in MODE_COLORS.items():
         out.append(Static(f"/events/mode/{lane}", "StateConfiguration",
                           {"values": ["on", "off"], "labels": [lane.upper(), " "],
-                           "colors": [c, (90, 90, 90, 60)]}))
+                           "colors": [c, (225, 225, 225)]}))
     return out
 
 

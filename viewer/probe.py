@@ -125,7 +125,7 @@ def decode(response: bytes, arrival_ns: int, timeline: str = "sim_time", wall: s
 def watch(url: str, sink: IO[str], *, stop: threading.Event | None = None, connect_timeout: float = 10.0) -> int:
     """Read ``url`` (``rerun+http://HOST:PORT/proxy``) until the server goes away or ``stop`` is set,
     writing one JSON line per data chunk to ``sink``. Returns the number of chunks."""
-    import grpc
+    import grpc  # type: ignore[import-untyped]  # grpcio: the dev extra (grpcio-tools pulls it in)
 
     u = urlparse(url)
     if u.scheme not in ("rerun+http", "rerun") or not u.hostname or not u.port:

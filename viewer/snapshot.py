@@ -242,6 +242,13 @@ if __name__ == "__main__":
 
 
 
+def _msg(v: Any) -> dict[int, Any]:
+    """A sub-message's fields by number ({} when absent)."""
+    from shipsync.viewer.probe import fields
+
+    return dict(fields(v)) if isinstance(v, bytes) else {}
+
+
 def _int64(v: int) -> int:
     return v - (1 << 64) if v >= 1 << 63 else v
 
@@ -282,14 +289,15 @@ class ViewerState:
             for m, x in parts:
                 if m == 2 and isinstance(x, bytes):
                     tl = dict(fields(x))
-                    name = dict(fields(tl[1])).get(1, b"") if isinstance(tl.get(1), bytes) else b""
-                    rng = dict(fields(tl[3])) if isinstance(tl.get(3), bytes) else None
-                    if isinstance(name, bytes) and rng is not None:
-                        st.ranges[name.decode()] = (_int64(int(rng.get(1, 0))), _int64(int(rng.get(2, 0))))
+                    name = _msg(tl.get(1)).get(1)
+                    rng = tl.get(3)
+                    if isinstance(name, bytes) and isinstance(rng, bytes):
+                        r = _msg(rng)
+                        st.ranges[name.decode()] = (_int64(int(r.get(1, 0))), _int64(int(r.get(2, 0))))
                 elif m == 3 and isinstance(x, bytes):
                     cur = dict(fields(x))
-                    name = dict(fields(cur[1])).get(1, b"") if isinstance(cur.get(1), bytes) else b""
-                    t = dict(fields(cur[3])).get(1, 0) if isinstance(cur.get(3), bytes) else None
+                    name = _msg(cur.get(1)).get(1)
+                    t = _msg(cur.get(3)).get(1)
                     if isinstance(name, bytes) and t is not None:
                         st.cursor = (name.decode(), _int64(int(t)))
             break

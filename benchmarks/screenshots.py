@@ -4,9 +4,9 @@ Both are taken in headless Chromium (:mod:`shipsync.viewer.snapshot`) from the r
 
 - ``web_viewer_recording.png``: ``shipsync sim paper`` (the whole 1500 s run), then ``shipsync view
   run.mcap --viewer web``; taken once the viewer's own state says the recording is loaded to its last
-  stamp and the time cursor stands there.
+  stamp and the time cursor stands there, and the page has stopped changing (all of it streamed in).
 - ``web_viewer_live.png``: a live ``shipsync up paper --speed 10 --viewer web``; taken while it runs,
-  once the viewer holds ``--live-at`` sim seconds (default 300, after the supply ship is on station).
+  once the viewer holds ``--live-at`` sim seconds (default 120, the approach done).
 
 Prints one JSON object (what was written, how long each took).
 """
@@ -69,7 +69,8 @@ def recording(tmp: Path, out: Path) -> dict[str, Any]:
         def loaded(st: ViewerState) -> bool:
             return st.at_end("sim_time", 1_500_000_000_000)
 
-        snap = snapshot(_url(web, grpc), width=WIDTH, height=HEIGHT, timeout=600, settle=5.0, until_state=loaded)
+        snap = snapshot(_url(web, grpc), width=WIDTH, height=HEIGHT, timeout=900, settle=5.0, until_state=loaded,
+                        stable_s=5.0)
     finally:
         _stop(proc)
     out.write_bytes(snap.png)
@@ -105,7 +106,7 @@ def live(tmp: Path, out: Path, at_s: float) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.screenshots", description=__doc__.splitlines()[0])
     p.add_argument("--only", choices=("live", "recording"), default=None)
-    p.add_argument("--live-at", type=float, default=300.0, metavar="S", help="sim seconds shown (default 300)")
+    p.add_argument("--live-at", type=float, default=120.0, metavar="S", help="sim seconds shown (default 120)")
     a = p.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {}

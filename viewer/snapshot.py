@@ -126,11 +126,13 @@ def _drawn(png: bytes) -> float:
 
 def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float = 60.0, settle: float = 3.0,
              min_drawn: float = 0.02, until: Callable[[bytes], bool] | None = None,
-             until_state: Callable[[ViewerState], bool] | None = None,
+             until_state: Callable[[ViewerState], bool] | None = None, stable_s: float = 0.0,
              chromium: str | None = None) -> Snapshot:
     """Load ``url``, wait until it has drawn at least ``min_drawn`` of its pixels (and, with ``until``,
     until ``until(png)`` holds; with ``until_state``, until the Rerun viewer's own state satisfies it),
-    then ``settle`` s more. The viewer's state at the end is in ``Snapshot.state``."""
+    then ``settle`` s more; with ``stable_s``, then until two screenshots ``stable_s`` apart are the same
+    (a recording still streaming in changes the page even with the cursor at its end: a server replays
+    its buffer newest first). The viewer's state at the end is in ``Snapshot.state``."""
     exe = chromium or find_chromium()
     if exe is None:
         raise SnapshotError("no chromium on PATH (Debian: apt-get install chromium)")
@@ -193,6 +195,15 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
                 if ready(png):
                     pipe.drain(settle)
                     png = shot()
+                    while stable_s > 0 and time.monotonic() < deadline:
+                        pipe.drain(stable_s)
+                        again = shot()
+                        if again == png:
+                            break
+                        png = again
+                    else:
+                        if stable_s > 0:
+                            raise SnapshotError(f"page kept changing for {timeout:.0f} s: {url}")
                     break
             else:
                 what = f"less than {min_drawn:.0%} of its pixels" if _drawn(png) < min_drawn else "what was asked"

@@ -50,6 +50,14 @@ class Snapshot:
     exceptions: list[str] = field(default_factory=list)
     title: str = ""
     seconds: float = 0.0
+    state: bytes | None = None  # the web viewer's encoded viewer state (see :func:`viewer_state`)
+
+
+# the Rerun web viewer's page keeps its handle as ``window._handle``; ``viewer_state()`` is the encoded
+# state answer of its viewer-control API (recordings, their timelines' ranges, the time cursor)
+_STATE_JS = """(() => { const h = window._handle; if (!h || !h.viewer_state) return null;
+  const b = h.viewer_state(); let s = ''; for (let i = 0; i < b.length; i += 0x8000)
+  s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000)); return btoa(s); })()"""
 
 
 class _Pipe:
@@ -118,9 +126,13 @@ def _drawn(png: bytes) -> float:
 
 def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float = 60.0, settle: float = 3.0,
              min_drawn: float = 0.02, until: Callable[[bytes], bool] | None = None,
+             until_state: Callable[[ViewerState], bool] | None = None, stable_s: float = 0.0,
              chromium: str | None = None) -> Snapshot:
     """Load ``url``, wait until it has drawn at least ``min_drawn`` of its pixels (and, with ``until``,
-    until ``until(png)`` holds), then ``settle`` s more."""
+    until ``until(png)`` holds; with ``until_state``, until the Rerun viewer's own state satisfies it),
+    then ``settle`` s more; with ``stable_s``, then until two screenshots ``stable_s`` apart are the same
+    (a recording still streaming in changes the page even with the cursor at its end: a server replays
+    its buffer newest first). The viewer's state at the end is in ``Snapshot.state``."""
     exe = chromium or find_chromium()
     if exe is None:
         raise SnapshotError("no chromium on PATH (Debian: apt-get install chromium)")
@@ -156,6 +168,21 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
                       {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False}, session=sid)
             pipe.call("Page.navigate", {"url": url}, session=sid)
             png = b""
+
+            def state() -> bytes | None:
+                reply = pipe.call("Runtime.evaluate", {"expression": _STATE_JS, "returnByValue": True},
+                                  session=sid, timeout=max(10.0, deadline - time.monotonic()))
+                value = reply.get("result", {}).get("value")
+                return base64.b64decode(value) if isinstance(value, str) else None
+
+            def ready(png: bytes) -> bool:
+                if _drawn(png) < min_drawn or (until is not None and not until(png)):
+                    return False
+                if until_state is None:
+                    return True
+                raw = state()
+                return raw is not None and until_state(ViewerState.parse(raw))
+
             def shot() -> bytes:
                 # a software-rendered frame of a big recording can take long on a loaded machine
                 left = max(10.0, deadline - time.monotonic())
@@ -165,16 +192,25 @@ def snapshot(url: str, *, width: int = 1600, height: int = 1000, timeout: float 
             while time.monotonic() < deadline:
                 pipe.drain(1.0)
                 png = shot()
-                if _drawn(png) >= min_drawn and (until is None or until(png)):
+                if ready(png):
                     pipe.drain(settle)
                     png = shot()
+                    while stable_s > 0 and time.monotonic() < deadline:
+                        pipe.drain(stable_s)
+                        again = shot()
+                        if again == png:
+                            break
+                        png = again
+                    else:
+                        if stable_s > 0:
+                            raise SnapshotError(f"page kept changing for {timeout:.0f} s: {url}")
                     break
             else:
                 what = f"less than {min_drawn:.0%} of its pixels" if _drawn(png) < min_drawn else "what was asked"
                 raise SnapshotError(f"page drew {what} in {timeout:.0f} s: {url}")
             # from the browser, not the page: a busy render loop must not block reading the title
             title = pipe.call("Target.getTargetInfo", {"targetId": page})["targetInfo"].get("title", "")
-            snap = Snapshot(png=png, title=title, seconds=time.monotonic() - t0)
+            snap = Snapshot(png=png, title=title, seconds=time.monotonic() - t0, state=state())
             for ev in pipe.events:
                 if ev.get("method") == "Runtime.consoleAPICalled":
                     args = ev["params"].get("args", [])
@@ -214,3 +250,72 @@ def cli(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(cli())
+
+
+
+def _msg(v: Any) -> dict[int, Any]:
+    """A sub-message's fields by number ({} when absent)."""
+    from shipsync.viewer.probe import fields
+
+    return dict(fields(v)) if isinstance(v, bytes) else {}
+
+
+def _int64(v: int) -> int:
+    return v - (1 << 64) if v >= 1 << 63 else v
+
+
+@dataclass
+class ViewerState:
+    """What the web viewer says it shows (its viewer-control state answer, read on the wire format):
+    the active recording, each timeline's time range and the time cursor, in the timeline's units
+    (ns for a duration timeline such as ``sim_time``)."""
+
+    raw: bytes
+    active: str = ""
+    ranges: dict[str, tuple[int, int]] = field(default_factory=dict)  # of the active recording
+    cursor: tuple[str, int] | None = None
+    views: list[str] = field(default_factory=list)
+
+    @classmethod
+    def parse(cls, raw: bytes) -> ViewerState:
+        # GetViewerStateResponse: active_store_id 2, recordings 3 (ViewerRecording: store_id 1,
+        # timelines 2 (ViewerTimeline: timeline 1 (name 1), time_range 3 (min 1, max 2)),
+        # current_time 3 (TimeCursor: timeline 1 (name 1), time 3 (value 1))), views 5 (name 3)
+        from shipsync.viewer.probe import fields
+
+        st = cls(raw)
+        recordings = []
+        for n, v in fields(raw):
+            if n == 2 and isinstance(v, bytes):
+                st.active = v.decode()
+            elif n == 3 and isinstance(v, bytes):
+                recordings.append(v)
+            elif n == 5 and isinstance(v, bytes):
+                st.views += [x.decode() for m, x in fields(v) if m == 3 and isinstance(x, bytes)]
+        for rec in recordings:
+            parts = list(fields(rec))
+            store = next((x.decode() for m, x in parts if m == 1 and isinstance(x, bytes)), "")
+            if st.active and store != st.active:
+                continue
+            for m, x in parts:
+                if m == 2 and isinstance(x, bytes):
+                    tl = dict(fields(x))
+                    name = _msg(tl.get(1)).get(1)
+                    rng = tl.get(3)
+                    if isinstance(name, bytes) and isinstance(rng, bytes):
+                        r = _msg(rng)
+                        st.ranges[name.decode()] = (_int64(int(r.get(1, 0))), _int64(int(r.get(2, 0))))
+                elif m == 3 and isinstance(x, bytes):
+                    cur = dict(fields(x))
+                    name = _msg(cur.get(1)).get(1)
+                    t = _msg(cur.get(3)).get(1)
+                    if isinstance(name, bytes) and t is not None:
+                        st.cursor = (name.decode(), _int64(int(t)))
+            break
+        return st
+
+    def at_end(self, timeline: str, end_ns: int, tol_ns: int = 0) -> bool:
+        """The recording's ``timeline`` reaches ``end_ns`` and the time cursor is at its end."""
+        rng = self.ranges.get(timeline)
+        return (rng is not None and rng[1] >= end_ns - tol_ns and self.cursor is not None
+                and self.cursor[0] == timeline and self.cursor[1] >= rng[1] - tol_ns)

@@ -26,6 +26,7 @@ from shipsync.ship.observer import ObserverState, OwnShipObserver, SyncObserver
 from shipsync.ship.offset import Offset
 from shipsync.ship.plant import GaussMarkovBias, Plant, saturate
 from shipsync.ship.sensor import Sensor
+from shipsync.ship.slope import SlidingSlope
 from shipsync.ship.vessel import Vec3, Vessel, rot, vessel, wrap
 from shipsync.wire.contract import (
     Command,
@@ -334,7 +335,7 @@ class MonitorNode:
         self.first_k: int | None = None
         self.last_fresh: float | None = None       # when the last fix pair that could correct arrived
         self._seen: tuple[float, float] = (-math.inf, -math.inf)  # stamps of the newest fixes used
-        self._samples: list[tuple[float, float]] = []            # (t, separation) within the window
+        self._samples = SlidingSlope()                            # (t, separation) within the window
         self.separation = -1.0
         self.closing = 0.0
         self.ordered_at = -1.0
@@ -343,24 +344,12 @@ class MonitorNode:
         self.status = ""
 
     def _closing_speed(self) -> float:
-        """−d(separation)/dt over the window; 0 until it spans half the window."""
+        """−d(separation)/dt over the window; 0 until it spans half the window. The slope is kept up to date
+        as fixes come and go (:class:`SlidingSlope`; :func:`window_slope` is its two-pass reference)."""
         xs = self._samples
-        if len(xs) < 3 or xs[-1][0] - xs[0][0] < 0.5 * self.window - 1e-9:
+        if len(xs) < 3 or xs.span() < 0.5 * self.window - 1e-9:
             return 0.0
-        # the least-squares slope, mean-centred; two plain loops add in the order the four sum()s over
-        # generators did (the same bits), at half their cost: this runs every tick over the whole window
-        st = sd = 0.0
-        for t, d in xs:
-            st += t
-            sd += d
-        n = len(xs)
-        tm, dm = st / n, sd / n
-        stt = std = 0.0
-        for t, d in xs:
-            dt = t - tm
-            stt += dt ** 2
-            std += dt * (d - dm)
-        return -std / stt
+        return -xs.slope()
 
     def step(self, k: int, inbox: Mapping[str, Any]) -> list[tuple[str, Any]]:
         t = k * self.dt
@@ -377,10 +366,9 @@ class MonitorNode:
                 ts = max(stamps)
                 self.separation = math.hypot(ms.eta[0] - mm.eta[0], ms.eta[1] - mm.eta[1])
                 xs = self._samples
-                if not xs or ts > xs[-1][0]:
-                    xs.append((ts, self.separation))
-                    while xs[0][0] < ts - self.window - 1e-9:
-                        del xs[0]
+                if not xs or ts > xs.samples[-1][0]:
+                    xs.append(ts, self.separation)
+                    xs.drop_before(ts - self.window - 1e-9)
                     self.closing = self._closing_speed()
         ttl = -1.0
         if self.separation >= 0.0:

@@ -94,7 +94,7 @@ def test_mcap_library_reads_every_message_byte_identical_with_crcs(tmp_path: Pat
 def test_message_writer_records_what_write_records(tmp_path: Path) -> None:
     """``shipsync sim``'s closure path (:meth:`RunWriter.message_writer`, size-only chunk cuts plus
     ``tick``) and :meth:`RunWriter.write` give the same messages, log times, sequences and audit; the
-    closure's publish time is the wall clock when it wrote."""
+    closure's publish time is the wall clock its caller read."""
     msgs = []
     for k in range(1, 400):
         t = k * 0.1
@@ -113,7 +113,7 @@ def test_message_writer_records_what_write_records(tmp_path: Path) -> None:
         for suffix, kind, m, numbered in msgs:
             if suffix not in puts:
                 puts[suffix] = w.message_writer(suffix, kind, c.encoder_for(kind), numbered=numbered)
-            puts[suffix](m)
+            puts[suffix](m, time.time_ns())
             w.tick()
         audit_b, received_b = w.audit(), w.received
     assert audit_a == audit_b and received_a == received_b == len(msgs)

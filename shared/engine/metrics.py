@@ -21,6 +21,7 @@ from shipsync.config.scenario import Scenario
 from shipsync.wire.contract import Estimate, ModeKind, ShipState
 
 _PACK = struct.Struct("<12d").pack
+_BREAKAWAY = ModeKind.BREAKAWAY  # compared every tick: a global, not an enum member lookup
 MAX_SERIES = 50_000  # points kept for the report: a longer run keeps every 2nd, 4th, … tick (memory stays flat)
 
 
@@ -37,7 +38,7 @@ class MetricsAccumulator:
         self.min_sep = math.inf
         self.final_e = (math.nan, math.nan, math.nan)
         self.last_est: Estimate | None = None
-        self.last_station = (math.nan, math.nan, math.nan)
+        self._last: tuple[float, tuple[float, float, float]] | None = None  # the newest (t, η_m)
         self.keep = keep_series
         self.series: dict[str, list[Any]] = {k: [] for k in ("t", "eta_m", "eta_s", "e", "obs_err", "tau")}
         self.stride = 1  # the series keeps the ticks whose count is a multiple of this
@@ -57,7 +58,7 @@ class MetricsAccumulator:
             self.n_eval += 1
         self.min_sep = min(self.min_sep, math.hypot(es[0] - em[0], es[1] - em[1]))
         self.final_e = e
-        self.last_station = self.offset.station(t, em)
+        self._last = (t, em)  # the station there, for the observer's error, is taken when it is asked for
         if self.keep and (self.steps - 1) % self.stride == 0:
             s = self.series
             if len(s["t"]) >= MAX_SERIES:  # full: keep every other point and take every other tick from now
@@ -77,6 +78,13 @@ class MetricsAccumulator:
                 (math.nan,) * 3 if est is None else
                 (est.eta_m_hat[0] - st[0], est.eta_m_hat[1] - st[1], est.eta_s_hat[0] - es[0]))
 
+    @property
+    def last_station(self) -> tuple[float, float, float]:
+        """The station at the newest step (NaN before the first)."""
+        if self._last is None:
+            return (math.nan, math.nan, math.nan)
+        return self.offset.station(*self._last)
+
     def add_estimate(self, est: Estimate) -> None:
         self.last_est = est
 
@@ -86,10 +94,10 @@ class MetricsAccumulator:
         self.watched = True
         if self.breakaway_at == self.breakaway_at:  # already ordered (not NaN)
             return
-        for m, v in ((mode, "mode"), (safety, "verdict")):
-            if m is not None and getattr(m, v) == ModeKind.BREAKAWAY:
-                self.breakaway_at = m.stamp
-                return
+        if mode is not None and mode.mode == _BREAKAWAY:
+            self.breakaway_at = mode.stamp
+        elif safety is not None and safety.verdict == _BREAKAWAY:
+            self.breakaway_at = safety.stamp
 
     def result(self, wall_s: float) -> dict[str, Any]:
         sc = self.sc

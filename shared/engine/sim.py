@@ -48,7 +48,7 @@ class DirectDelivery:
         self.latest: dict[str, Any] = {}
         self.stepping: list[tuple[Node, Mapping[str, Any]]] = [(n, self.latest) for n in self.nodes]
         self.writer = writer
-        self._puts: dict[str, Callable[[Any], None]] = {}  # per key: its MCAP writer, made on its first message
+        self._puts: dict[str, Callable[[Any, int], None]] = {}  # per key: its MCAP writer, made on its first message
         if writer is None:
             for n in self.nodes:  # nobody reads poses in one process unless they are logged
                 if hasattr(n, "publish_pose"):
@@ -58,19 +58,19 @@ class DirectDelivery:
 
     def deliver(self, _k: int, _t: float, outs: list[tuple[str, Any]]) -> None:
         """Tick k's outputs: into the shared inbox (read at k+1) and the MCAP."""
-        inbox, writer = self.latest, self.writer
+        self.latest.update(outs)
+        writer = self.writer
         if writer is None:
-            inbox.update(outs)
             return
         puts = self._puts
+        now = time.time_ns()  # publish time: the wall clock, read once for the tick's messages
         for suffix, msg in outs:
-            inbox[suffix] = msg
             put = puts.get(suffix)
             if put is None:
                 kind = kind_for_suffix(suffix)
                 put = puts[suffix] = writer.message_writer(suffix, kind, encoder_for(kind),
                                                            numbered=hasattr(msg, "seq"))
-            put(msg)
+            put(msg, now)
         writer.tick()
 
 

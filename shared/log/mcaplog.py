@@ -689,9 +689,10 @@ class RunWriter:
         self._sink.add_message(ch.cid, log_time_ns, publish_time_ns, sequence, data)
 
     def message_writer(self, suffix: str, kind: str, encode: Callable[[Any], bytes], *,
-                       numbered: bool) -> Callable[[Any], None]:
-        """:meth:`write` for one channel as a closure ``put(msg)``: ``encode(msg)`` recorded with log time =
-        ``msg.stamp``, publish time = now (wall clock) and sequence ``msg.seq`` (``shipsync sim``'s hot loop).
+                       numbered: bool) -> Callable[[Any, int], None]:
+        """:meth:`write` for one channel as a closure ``put(msg, publish_ns)``: ``encode(msg)`` recorded with
+        log time = ``msg.stamp``, publish time ``publish_ns`` (the wall clock: the caller reads it once for all
+        the messages of a tick) and sequence ``msg.seq`` (``shipsync sim``'s hot loop).
         ``numbered=False``: the messages have no seq of their own and are numbered 1, 2, …
         Call :meth:`tick` once per loop iteration: the closure cuts chunks on size only."""
         ch = self._channels.get(suffix) or self._channel(suffix, kind)
@@ -700,10 +701,9 @@ class RunWriter:
         # McapSink's appender in line (one call a message fewer): the same record, index entry and cut
         buf, idx, limit, flush = self._sink.open_chunk(cid)
         pack, extend_idx, extend = _MSG.pack, idx.extend, buf.extend
-        now = time.time_ns  # publish_time: the wall clock when recorded (log_time is sim time)
 
         if numbered:
-            def put(msg: Any) -> None:
+            def put(msg: Any, publish_ns: int) -> None:
                 ns, seq = round(msg.stamp * 1e9), msg.seq
                 if seq == a._next:  # SeqAudit.add's in-order case, without the call
                     a.count += 1
@@ -713,12 +713,12 @@ class RunWriter:
                     audit(seq)
                 data = encode(msg)
                 extend_idx((ns, len(buf)))
-                extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, now()))
+                extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, publish_ns))
                 extend(data)
                 if len(buf) >= limit:
                     flush()
         else:
-            def put(msg: Any) -> None:
+            def put(msg: Any, publish_ns: int) -> None:
                 ns = round(msg.stamp * 1e9)
                 ch.auto_seq = seq = ch.auto_seq + 1
                 if seq == a._next:  # always, unless the channel was also written to another way
@@ -729,7 +729,7 @@ class RunWriter:
                     audit(seq)
                 data = encode(msg)
                 extend_idx((ns, len(buf)))
-                extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, now()))
+                extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, publish_ns))
                 extend(data)
                 if len(buf) >= limit:
                     flush()

@@ -1,15 +1,20 @@
 """In-process speed: ``shipsync sim`` on ``paper`` against a straightforward numpy version of the same loop.
 
-Measures, side by side in one process (pairs interleaved so that machine noise hits both alike):
+Measures, side by side (runs interleaved so that machine noise hits all alike):
 
-- the real-time factor of :func:`shipsync.services.sim.simulate` on ``shared/scenarios/paper.toml`` with MCAP writing
-  (what ``shipsync sim`` does by default) and without it, plus the whole ``shipsync sim`` command;
+- the headline: N runs each of the ``shipsync sim`` command on ``paper`` with its MCAP (the default), with
+  ``--no-mcap``, and on ``sea-state-4`` (MCAP), each its own process; the real-time factor is the loop's, from
+  its ``metrics.json``, reported as the median; with ``--baseline CMD`` the same runs of another build
+  (e.g. ``"env PYTHONPATH=/path/to/other python -m shipsync"``) are interleaved with them, run for run;
+- the loop of :func:`shipsync.services.sim.simulate` in this process with and without MCAP: real-time
+  factor, and wall and CPU time per tick (CPU time is less sensitive to other work on the machine);
 - :class:`NumpyLoop`: the same tick loop written the obvious way with numpy 3×3 matrices and
   ``np.linalg.solve`` (equations (1), (6), (7)–(11), fixed-step RK4, the main ship's helm), and the
   ratio shipsync / numpy. The reference is checked to follow the same trajectory (final errors agree);
 - scaling: cost per simulated second against the run length, and cost against the tick rate.
 
-Prints one JSON object. ``python -m benchmarks.bench_sim [--repeats N] [--quick]``.
+Prints one JSON object, with the load average before and after.
+``python -m benchmarks.bench_sim [--repeats N] [--quick] [--only-cli] [--baseline CMD]``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import hashlib
 import json
 import math
 import os
+import resource
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -36,6 +43,12 @@ from benchmarks import ROOT, emit, log, median
 
 PAPER = ROOT / "shared" / "scenarios" / "paper.toml"
 TARGET_RTF = 1000.0
+# the headline runs: (label, scenario, extra arguments, target real-time factor)
+COMMANDS: tuple[tuple[str, str, tuple[str, ...], float], ...] = (
+    ("paper", "paper", (), TARGET_RTF),
+    ("paper_no_mcap", "paper", ("--no-mcap",), TARGET_RTF),
+    ("sea_state_4", "sea-state-4", (), 500.0),
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,12 +300,54 @@ def shipsync_run(sc: Scenario, mcap: bool) -> dict[str, Any]:
     from shipsync.services.sim import simulate
 
     with tempfile.TemporaryDirectory(prefix="bench-sim-") as d:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         metrics, _ = simulate(sc, Path(d), mcap=mcap)
+        metrics["cpu_total_s"] = time.process_time() - c0  # this process: the loop, building, the MCAP's close
         metrics["wall_total_s"] = time.perf_counter() - t0  # incl. building nodes, opening/closing MCAP
         if mcap:
             metrics["mcap_bytes"] = (Path(d) / "run.mcap").stat().st_size
     return metrics
+
+
+def command_run(prefix: list[str], scenario: str, extra: tuple[str, ...]) -> dict[str, Any]:
+    """One ``shipsync sim SCENARIO --quiet --no-report [extra]`` process: its loop's real-time factor (from
+    ``metrics.json``), the process's wall time and its CPU time (user + system, the whole process)."""
+    with tempfile.TemporaryDirectory(prefix="bench-cmd-") as d:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run([*prefix, "sim", scenario, "--out", d, "--quiet", "--no-report", *extra], check=True,
+                       stdout=subprocess.DEVNULL, timeout=600, cwd=d)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        m = json.loads((Path(d) / "metrics.json").read_text())
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"realtime_factor": m["realtime_factor"], "loop_wall_s": m["wall_s"], "steps": m["steps"],
+            "process_wall_s": wall, "process_cpu_s": cpu, "state_digest": m["state_digest"]}
+
+
+def command_runs(builds: dict[str, list[str]], reps: int) -> dict[str, Any]:
+    """``reps`` rounds; in each, every headline command once per build, in turn (interleaved)."""
+    runs: dict[str, dict[str, list[dict[str, Any]]]] = {b: {c[0]: [] for c in COMMANDS} for b in builds}
+    for _ in range(reps):
+        for label, scenario, extra, _target in COMMANDS:
+            for b, prefix in builds.items():
+                runs[b][label].append(command_run(prefix, scenario, extra))
+    out: dict[str, Any] = {}
+    for b, by_cmd in runs.items():
+        out[b] = {}
+        for label, scenario, extra, target in COMMANDS:
+            rs = by_cmd[label]
+            rtf = [r["realtime_factor"] for r in rs]
+            out[b][label] = {
+                "command": shlex.join(["shipsync", "sim", scenario, *extra]),
+                "rtf": rtf, "rtf_median": median(rtf), "target_rtf": target,
+                "meets_target": median(rtf) >= target,
+                "loop_us_per_tick_median": 1e6 * median([r["loop_wall_s"] / r["steps"] for r in rs]),
+                "process_wall_median_s": median([r["process_wall_s"] for r in rs]),
+                "process_cpu_median_s": median([r["process_cpu_s"] for r in rs]),
+                "state_digest": sorted({r["state_digest"] for r in rs}),
+            }
+    return out
 
 
 def cli_run(scenario: Path) -> dict[str, Any]:
@@ -342,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="simulated seconds for the numpy side-by-side pairs (the reference is slow)")
     p.add_argument("--quick", action="store_true", help="one repeat, short runs (a smoke check)")
     p.add_argument("--no-lockstep", action="store_true", help="skip the lockstep scaling runs")
+    p.add_argument("--only-cli", action="store_true", help="only the headline `shipsync sim` command runs")
+    p.add_argument("--baseline", metavar="CMD", default="",
+                   help="another build's shipsync command, e.g. 'env PYTHONPATH=/x python -m shipsync': its "
+                        "headline runs are interleaved with this one's")
     a = p.parse_args(argv)
     reps = 1 if a.quick else max(1, a.repeats)
     base = load_scenario(PAPER)
@@ -351,6 +410,23 @@ def main(argv: list[str] | None = None) -> int:
                            "numpy": np.__version__,
                            "openblas_env": {k: v for k, v in os.environ.items() if k.startswith("OPENBLAS")}}
     full = base.with_overrides(duration_s=150.0) if a.quick else base
+    out["load_before"] = [round(x, 2) for x in os.getloadavg()]
+
+    # 0. the headline: the `shipsync sim` command, this build (and a baseline), interleaved
+    builds = {"this": [sys.executable, "-P", "-m", "shipsync"]}  # -P: the current folder cannot shadow it
+    if a.baseline:
+        builds["baseline"] = shlex.split(a.baseline)
+    log(f"bench_sim: shipsync sim commands × {reps} ({', '.join(builds)})")
+    out["commands"] = command_runs(builds, reps)
+    if a.baseline:
+        out["baseline_command"] = a.baseline
+    head = out["commands"]["this"]["paper"]
+    out["target_rtf"] = TARGET_RTF
+    out["meets_target"] = head["meets_target"]
+    if a.only_cli:
+        out["load_after"] = [round(x, 2) for x in os.getloadavg()]
+        emit(out)
+        return 0
 
     # 1. shipsync sim, with and without MCAP, interleaved
     log(f"bench_sim: shipsync sim {full.duration_s:g} s × {reps} (MCAP on/off)")
@@ -368,12 +444,12 @@ def main(argv: list[str] | None = None) -> int:
         "wall_no_mcap_median_s": median([m["wall_s"] for m in off]),
         "us_per_tick_mcap": 1e6 * median([m["wall_s"] / m["steps"] for m in on]),
         "us_per_tick_no_mcap": 1e6 * median([m["wall_s"] / m["steps"] for m in off]),
+        "cpu_us_per_tick_mcap": 1e6 * median([m["cpu_total_s"] / m["steps"] for m in on]),
+        "cpu_us_per_tick_no_mcap": 1e6 * median([m["cpu_total_s"] / m["steps"] for m in off]),
         "mcap_cost_ratio": median([m1["wall_s"] / m0["wall_s"] for m1, m0 in zip(on, off, strict=True)]),
         "mcap_bytes": on[0].get("mcap_bytes"),
         "final_error_xy_m": off[0]["final_error_xy_m"],
     }
-    out["target_rtf"] = TARGET_RTF
-    out["meets_target"] = out["shipsync"]["rtf_mcap_median"] >= TARGET_RTF
 
     # 2. the whole command
     log(f"bench_sim: shipsync sim command × {reps}")
@@ -447,6 +523,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append({"duration_s": L, "tick_hz": hz, "ticks": ticks, "wall_s": w,
                              "ms_per_tick": 1e3 * w / ticks, "rtf": L / w})
         out["scaling"]["lockstep"] = rows
+    out["load_after"] = [round(x, 2) for x in os.getloadavg()]
     emit(out)
     return 0
 

@@ -214,6 +214,35 @@ def num(v: Any) -> float | None:
 
 def render_sim(d: dict[str, Any]) -> Section:
     s = Section("In one process: `shipsync sim`")
+    cmds = d.get("commands", {})
+    this, base = cmds.get("this", {}), cmds.get("baseline")
+    if this:
+        load = d.get("load_before"), d.get("load_after")
+        s.body += [
+            f"The `shipsync sim` command, {d['repeats']} runs each, interleaved (every command once per round"
+            + (", each next to the same run of the baseline build" if base else "")
+            + "); real-time factor = simulated seconds / loop wall time, from each run's `metrics.json`; "
+            f"load average (1, 5, 15 min) before {load[0]}, after {load[1]}.", "",
+        ]
+        rows = []
+        for label, r in this.items():
+            row = [f"`{r['command']}`", f3(r["rtf_median"], "×"), f"≥ {f3(r['target_rtf'], '×')}",
+                   f3(r["loop_us_per_tick_median"]), f3(r["process_cpu_median_s"], "s"),
+                   ", ".join(f3(x) for x in r["rtf"])]
+            if base:
+                b = base[label]
+                row += [f3(b["rtf_median"], "×"), f3(r["rtf_median"] / b["rtf_median"], "×")]
+            rows.append(row)
+        s.body += table(["command", "real-time factor (median)", "target", "loop µs per tick",
+                         "process CPU", "runs", *(["baseline (median)", "this / baseline"] if base else [])],
+                        rows)
+        if base:
+            s.body += [f"Baseline: `{d.get('baseline_command', '')}`.", ""]
+        for r in this.values():
+            s.figures.append(Figure(f"`{r['command']}`, real-time factor (median)", f3(r["rtf_median"], "×"),
+                                    f"≥ {f3(r['target_rtf'], '×')}", verdict(r["meets_target"]), "sim"))
+    if "shipsync" not in d:  # --only-cli
+        return s
     ss, ref, cli = d["shipsync"], d["numpy_reference"], d["cli"]
     reps = d["repeats"]
     s.body += [
@@ -221,13 +250,13 @@ def render_sim(d: dict[str, Any]) -> Section:
         f"{reps} runs each, interleaved; the loop of `shipsync.services.sim.simulate` as `shipsync sim` runs it "
         "(real-time factor = simulated seconds / loop wall time).", "",
     ]
-    s.body += table(["run", "real-time factor (median)", "µs per tick", "runs"], [
+    s.body += table(["run", "real-time factor (median)", "µs per tick", "CPU µs per tick", "runs"], [
         ["with MCAP (the default)", f3(ss["rtf_mcap_median"], "×"), f3(ss["us_per_tick_mcap"]),
-         ", ".join(f3(x) for x in ss["rtf_mcap"])],
+         f3(ss.get("cpu_us_per_tick_mcap")), ", ".join(f3(x) for x in ss["rtf_mcap"])],
         ["without MCAP (`--no-mcap`)", f3(ss["rtf_no_mcap_median"], "×"), f3(ss["us_per_tick_no_mcap"]),
-         ", ".join(f3(x) for x in ss["rtf_no_mcap"])],
+         f3(ss.get("cpu_us_per_tick_no_mcap")), ", ".join(f3(x) for x in ss["rtf_no_mcap"])],
         ["whole `shipsync sim --quiet --no-report` command", f3(cli["rtf_end_to_end_median"], "×"),
-         "", f"process wall {f3(cli['process_wall_median_s'], 's')} incl. interpreter start and imports"],
+         "", "", f"process wall {f3(cli['process_wall_median_s'], 's')} incl. interpreter start and imports"],
     ])
     s.body += [f"Writing the MCAP costs {f3(ss['mcap_cost_ratio'], '×')} the loop without it "
                f"({f3(ss.get('mcap_bytes'))} bytes written).", ""]
@@ -262,12 +291,13 @@ def render_sim(d: dict[str, Any]) -> Section:
             [f3(r["duration_s"]), f3(r["tick_hz"]), f3(r["ticks"]), f3(r["wall_s"]), f3(r["ms_per_tick"]),
              f3(r["rtf"], "×")] if "error" not in r else
             [f3(r["duration_s"]), f3(r["tick_hz"]), "failed", r["error"], "", ""] for r in sc["lockstep"]])
-    s.figures.append(Figure("`shipsync sim` on paper, real-time factor (default, with MCAP)",
-                            f3(ss["rtf_mcap_median"], "×"), "≥ 1,000×",
-                            verdict(ss["rtf_mcap_median"] >= 1000), "sim"))
-    s.figures.append(Figure("`shipsync sim --no-mcap` on paper, real-time factor",
-                            f3(ss["rtf_no_mcap_median"], "×"), "≥ 1,000×",
-                            verdict(ss["rtf_no_mcap_median"] >= 1000), "sim"))
+    if not this:  # results of a bench without the command runs
+        s.figures.append(Figure("`shipsync sim` on paper, real-time factor (default, with MCAP)",
+                                f3(ss["rtf_mcap_median"], "×"), "≥ 1,000×",
+                                verdict(ss["rtf_mcap_median"] >= 1000), "sim"))
+        s.figures.append(Figure("`shipsync sim --no-mcap` on paper, real-time factor",
+                                f3(ss["rtf_no_mcap_median"], "×"), "≥ 1,000×",
+                                verdict(ss["rtf_no_mcap_median"] >= 1000), "sim"))
     s.figures.append(Figure("shipsync / straightforward numpy, same loop", f3(ref["speedup_median"], "×"),
                             "(context: the issue puts numpy at ~30×)", "info", "sim"))
     return s
@@ -606,7 +636,8 @@ RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {
-    "sim": [("`shipsync sim` on paper, real-time factor (default, with MCAP)", "≥ 1,000×")],
+    "sim": [("`shipsync sim paper`, real-time factor (median)", "≥ 1,000×"),
+            ("`shipsync sim sea-state-4`, real-time factor (median)", "≥ 500×")],
     "bus": [("lockstep tick / Zenoh round trip", "≤ 2×"),
             ("real time 100 Hz, period jitter p99", "≤ 0.5 ms"),
             ("real time 100 Hz, measurement → thrust latency p99", "≤ 2 ms"),

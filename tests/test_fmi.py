@@ -1,8 +1,10 @@
-"""FMI 2.0: shipsync's nodes exported as FMUs (pythonfmu) and validated (fmpy), an exported plant and an
-independent FMU running as plant-supply (fmpy), broken FMUs stopping a run in one line.
+"""FMI 2.0: shipsync's nodes exported as FMUs (pythonfmu) and validated (fmpy), the exported system in
+libcosim against ``shipsync sim`` message for message, an exported plant and an independent FMU running as
+plant-supply (fmpy), broken FMUs stopping a run in one line, and pythonfmu 0.7.0's multi-instance bug
+reduced to a reproducer beside the workaround the exported FMUs carry.
 
-Every run that instantiates an FMU is its own process: pythonfmu 0.7's native wrapper crashes when a
-second instance of one of shipsync's FMUs is made in a process that already holds one (docs/FMI.md)."""
+Every run that instantiates an FMU is its own process (with a timeout): an FMU runs Python inside the
+process, and a crash there must not take the test run down."""
 
 from __future__ import annotations
 
@@ -175,3 +177,119 @@ except Exception as exc:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "refused" in r.stdout, r.stdout + r.stderr
     assert "status 2 (discard)" in r.stdout  # pythonfmu: do_step returned False (the reason goes to the log)
+
+
+_INSTANCES = """
+import gc, sys
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+p, n = sys.argv[1], int(sys.argv[2])
+md = read_model_description(p)
+d = extract(p)
+keep = []
+for i in range(n):
+    f = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
+                  instanceName=f"i{i}")
+    f.instantiate(loggingOn=True)
+    f.setupExperiment(startTime=0.0)
+    f.enterInitializationMode()
+    f.exitInitializationMode()
+    f.doStep(0.0, 0.1)
+    keep.append(f)
+    gc.collect()
+    print("instance", i, flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_pythonfmu_findclass_over_releases_the_module_dict_and_one_reference_back_fixes_it(
+        system: Path, tmp_path: Path) -> None:
+    """pythonfmu 0.7.0's findClass (PySlaveInstance.cpp) ends with ``Py_DECREF(pGlobals)`` on the borrowed
+    ``PyModule_GetDict`` of the FMU's module: one reference too many per instance. A script whose class
+    body holds no functions (nothing else keeps the dict) loses the dict at the second instance; the
+    exported FMUs take one reference back per execution of their module (shipsync.fmi.export)."""
+    from pythonfmu import FmuBuilder
+
+    base = REPO / "tests" / "fmi" / "tiny_base.py"
+    plain = tmp_path / "plain" / "sub.py"
+    fixed = tmp_path / "fixed" / "subfix.py"
+    for script, extra in ((plain, ""), (fixed, "ctypes.pythonapi.Py_IncRef(ctypes.py_object(globals()))\n")):
+        script.parent.mkdir()
+        (script.parent / base.name).write_text(base.read_text())  # the builder imports the script
+        script.write_text("import ctypes\n\nfrom tiny_base import TinyBase\n\n" + extra
+                          + f"\n\nclass {script.stem.title()}(TinyBase):\n    pass\n")
+    fmus = [Path(FmuBuilder.build_FMU(s, dest=s.parent, project_files=[s.parent / base.name]))
+            for s in (plain, fixed)]
+
+    def instances(fmu: Path, n: int) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-c", _INSTANCES, str(fmu), str(n)], capture_output=True,
+                              text=True, timeout=120)
+
+    bad = instances(fmus[0], 3)
+    if bad.returncode == 0:
+        pytest.fail("pythonfmu's findClass no longer over-releases the module dict: the workaround in "
+                    "shipsync.fmi.export (and this reproducer) can go")
+    made = [ln for ln in bad.stdout.splitlines() if ln.startswith("instance")]
+    assert made == ["instance 0"], bad.stdout  # the first instance works, the second not
+    assert "has no attribute 'Sub'" in bad.stdout or bad.returncode < 0, bad.stdout + bad.stderr
+    good = instances(fmus[1], 20)
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert [ln for ln in good.stdout.splitlines() if ln.startswith("instance")][-1] == "instance 19"
+    # and the exported FMUs: three instances of one in a process (libcosim's system has one of each, and
+    # each FMU's module has its own name, so that alone would not show it)
+    own = instances(system / "helm.fmu", 3)
+    assert own.returncode == 0, own.stdout[-2000:] + own.stderr[-2000:]
+
+
+_COSIM = """
+import json, sys
+from pathlib import Path
+from shipsync.config.scenario import load_scenario
+from shipsync.fmi.osp import run_system
+sc = load_scenario("paper").with_overrides(duration_s=float(sys.argv[2]))
+trace = {}
+metrics = run_system(sc, Path(sys.argv[1]), trace=trace)
+Path(sys.argv[3]).write_text(json.dumps({"metrics": metrics, "trace": trace}))
+"""
+
+
+@pytest.mark.slow
+def test_the_system_in_libcosim_reproduces_sim_message_for_message(system: Path, tmp_path: Path) -> None:
+    """All eight exported FMUs in one libcosim execution (fixed step at dt) against ``shipsync sim``'s MCAP:
+    every message every node published, every variable, matched by key and seq."""
+    from shipsync.fmi.names import flatten
+    from shipsync.log.mcaplog import read_messages
+    from shipsync.nodes.graph import NODES, STEPPED
+    from shipsync.wire.contract import decode
+
+    out = tmp_path / "cosim.json"
+    r = subprocess.run([sys.executable, "-c", _COSIM, str(system), DURATION, str(out)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(out.read_text())
+    r0, native = _sim(tmp_path / "native")
+    assert r0.returncode == 0, r0.stderr
+    assert got["metrics"]["state_digest"] == native["state_digest"]
+    assert got["metrics"]["final_error_xy_m"] == native["final_error_xy_m"]
+    assert got["metrics"]["min_separation_m"] == native["min_separation_m"]
+    keys = {o for n in STEPPED for o in NODES[n].outputs if not o.startswith("pose/")}
+    assert set(got["trace"]) == keys
+    logged: dict[tuple[str, int], list] = {}
+    for m in read_messages(tmp_path / "native" / "run.mcap"):
+        if m.suffix in keys:
+            msg = decode(m.kind, m.data)
+            logged[(m.suffix, msg.seq)] = flatten(m.suffix, msg)
+    compared = worst = 0.0
+    for key, rows in got["trace"].items():
+        seq = next(i for i, v in enumerate(variables(key)) if v.field == "seq")
+        assert len(rows) >= 0.9 * (float(DURATION) * 10) or key == "mode", (key, len(rows))
+        for k, values in rows:
+            want = logged[(key, values[seq])]
+            for v, a, b in zip(variables(key), values, want, strict=True):
+                compared += 1
+                if v.type == "Real":
+                    worst = max(worst, abs(a - b) / max(abs(b), 1e-300))
+                else:
+                    assert a == b, (key, k, v.name, a, b)
+    assert compared > 50_000
+    assert worst <= 1e-9, worst  # measured: 0.0, bit for bit

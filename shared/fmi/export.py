@@ -22,7 +22,23 @@ from shipsync.fmi.slave import CONFIG, SCENARIO
 from shipsync.nodes.graph import NODES, PRODUCERS, STEPPED, nodes_named
 from shipsync.nodes.registry import build_node
 
-SCRIPT = "shipsync_fmu.py"
+# The FMU's Python module (resources/NAME.py, named after the model identifier so that two FMUs in one
+# process do not share a cached module). pythonfmu 0.7.0's native findClass releases a borrowed reference
+# to the module's dict once per instance (``Py_DECREF(pGlobals)`` after ``PyModule_GetDict``), which frees
+# the dict after a few instances in one process ("module has no attribute", then a segfault): every
+# execution of the module (its import, and the re-execution findClass does per instance) takes one
+# reference back. Where the wrapper is fixed this keeps one module dict alive that lives anyway.
+SCRIPT_BODY = '''"""shipsync node as an FMU (see shipsync.fmi.slave)."""
+import ctypes
+
+from shipsync.fmi.slave import NodeSlave
+
+ctypes.pythonapi.Py_IncRef(ctypes.py_object(globals()))  # see shipsync.fmi.export: pythonfmu 0.7's findClass
+
+
+class ShipsyncNode(NodeSlave):
+    pass
+'''
 OSP_NS = "http://opensimulationplatform.com/MSMI/OSPSystemStructure"
 OSP_FILE = "OspSystemStructure.xml"
 
@@ -111,10 +127,8 @@ def export_fmu(sc: Scenario, node: str, out: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="shipsync-fmu-") as tmp:
         d = Path(tmp)
-        script = d / SCRIPT
-        script.write_text('"""shipsync node as an FMU (see shipsync.fmi.slave)."""\n'
-                          "from shipsync.fmi.slave import NodeSlave\n\n\n"
-                          "class ShipsyncNode(NodeSlave):\n    pass\n", encoding="utf-8")
+        script = d / f"{model_identifier(node)}.py"
+        script.write_text(SCRIPT_BODY, encoding="utf-8")
         (d / CONFIG).write_text(json.dumps({"node": node, "model": model_identifier(node), "scenario": sc.name}),
                                 encoding="utf-8")
         (d / SCENARIO).write_text(scenario_toml(sc), encoding="utf-8")

@@ -19,6 +19,9 @@ from shipsync.engine.metrics import MetricsAccumulator
 from shipsync.errors import UserError
 from shipsync.fmi.export import OSP_FILE
 from shipsync.fmi.names import build, gather, variables
+from shipsync.fmi.slave import published
+from shipsync.nodes.graph import NODES, STEPPED
+from shipsync.nodes.registry import build_node
 
 
 class CosimError(UserError):
@@ -31,9 +34,40 @@ def _last_error() -> str:
     return str(get_last_error_message())
 
 
-def run_system(sc: Scenario, folder: Path, *, steps: int | None = None) -> dict[str, Any]:
+class _Probe:
+    """One key's variables on one simulator, read from libcosim's last-value observer by type."""
+
+    def __init__(self, key: str, node: str, idx: int, refs: dict[str, int]) -> None:
+        self.key, self.node, self.idx = key, node, idx
+        vs = variables(key)
+        missing = [v.name for v in vs if v.name not in refs]
+        if missing:
+            raise CosimError(f"{node}.fmu: no variable {missing[0]!r}")
+        self.n = len(vs)
+        self.groups = [(kind, [i for i, v in enumerate(vs) if v.type == kind],
+                        [refs[v.name] for v in vs if v.type == kind]) for kind in ("Real", "Integer", "Boolean")]
+        self.groups = [g for g in self.groups if g[1]]
+        self.seq = next(i for i, v in enumerate(vs) if v.field == "seq")
+
+    def read(self, obs: Any) -> list[Any]:
+        vals: list[Any] = [None] * self.n
+        for kind, pos, refs in self.groups:
+            got = {"Real": obs.last_real_values, "Integer": obs.last_integer_values,
+                   "Boolean": obs.last_boolean_values}[kind](self.idx, refs)
+            for i, x in zip(pos, got, strict=True):
+                vals[i] = bool(x) if kind == "Boolean" else x
+        return vals
+
+
+def run_system(sc: Scenario, folder: Path, *, steps: int | None = None,
+               trace: dict[str, list[tuple[int, list[Any]]]] | None = None) -> dict[str, Any]:
     """Step the system in ``folder`` for the scenario's ticks (or ``steps``); the metrics of ``shipsync sim``
-    computed from the plants' states as libcosim's observer reads them after every step."""
+    computed from the plants' states as libcosim's observer reads them after every step.
+
+    ``trace``, when given, receives every message every simulator published from tick 1 on, key → [(tick,
+    the values of :func:`variables`)], a message being a new ``seq`` (tick 0 is the scenario's initial
+    condition, before libcosim's first observation). Reading all of them costs time: the real-time factor
+    is measured without it."""
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimObserver import CosimObserver
@@ -47,42 +81,48 @@ def run_system(sc: Scenario, folder: Path, *, steps: int | None = None) -> dict[
         raise CosimError(f"{folder / OSP_FILE}: libcosim refused it: {exc}") from None
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)
-    probes: list[tuple[str, int, list[int], list[int], str]] = []  # key, slave, real refs, int refs, node
-    for key, node in (("state/main", "plant-main"), ("state/supply", "plant-supply"), ("est", "observer")):
+
+    def probe(key: str, node: str) -> _Probe:
         idx = ex.slave_index_from_instance_name(node)
-        refs = {v.name: v.reference for v in ex.slave_variables(idx)}
-        names = {n.decode() if isinstance(n, bytes) else n: r for n, r in refs.items()}
-        vs = variables(key)
-        missing = [v.name for v in vs if v.name not in names]
-        if missing:
-            raise CosimError(f"{node}.fmu: no variable {missing[0]!r}")
-        probes.append((key, idx, [names[v.name] for v in vs if v.type == "Real"],
-                       [names[v.name] for v in vs if v.type != "Real"], node))
+        if idx is None:
+            raise CosimError(f"{folder / OSP_FILE}: no simulator {node!r}")
+        refs = {(v.name.decode() if isinstance(v.name, bytes) else v.name): v.reference
+                for v in ex.slave_variables(idx)}
+        return _Probe(key, node, idx, refs)
+
+    metric = [probe("state/main", "plant-main"), probe("state/supply", "plant-supply"), probe("est", "observer")]
+    traced: list[_Probe] = []
+    if trace is not None:
+        for node in STEPPED:
+            if ex.slave_index_from_instance_name(node) is None:
+                continue
+            traced.extend(probe(key, node) for key in published(NODES[node].outputs))
+    last: dict[str, Any] = {}
     acc = MetricsAccumulator(sc)
     n = sc.steps if steps is None else steps
-    t0 = time.perf_counter()
 
     def read(k: int) -> None:
         msgs: dict[str, Any] = {}
-        for key, idx, reals, ints, _ in probes:
-            rv = iter(obs.last_real_values(idx, reals))
-            iv = iter(obs.last_integer_values(idx, ints[:1]) + [0] * (len(ints) - 1))  # seq; the rest unread
-            vals = [next(rv) if v.type == "Real" else next(iv) for v in variables(key)]
-            f = gather(key, vals)
+        for p in metric:
+            f = gather(p.key, p.read(obs))
             if f.get("seq", 0) > 0:
-                if key == "est":  # its Boolean (corrected) is not read: the metrics do not use it
-                    f["corrected"] = True
-                msgs[key] = build(key, f)
+                msgs[p.key] = build(p.key, f)
         acc.add(k, msgs["state/main"], msgs["state/supply"])
         if "est" in msgs:
             acc.add_estimate(msgs["est"])
+        if trace is not None:
+            for p in traced:
+                vals = p.read(obs)
+                s = vals[p.seq]
+                if s > 0 and s != last.get(p.key):
+                    last[p.key] = s
+                    trace.setdefault(p.key, []).append((k, vals))
 
     # Tick 0 is the initial condition: libcosim initializes inside its first step and its observers sample
     # after it, so the plants' tick-0 states come from the scenario (the built-in plants' step(0), no inputs).
-    from shipsync.nodes.registry import build_node
-
-    first = {key: dict(build_node(node, sc).step(0, {}))[key] for key, *_, node in probes[:2]}
+    first = {p.key: dict(build_node(p.node, sc).step(0, {}))[p.key] for p in metric[:2]}
     acc.add(0, first["state/main"], first["state/supply"])
+    t0 = time.perf_counter()
     for k in range(1, n + 1):
         if not ex.step(1):
             raise CosimError(f"{folder / OSP_FILE}: libcosim failed the step to t = {k * sc.dt:g} s: {_last_error()}")

@@ -1,6 +1,6 @@
 """The inside of an exported FMU: a pythonfmu slave that steps one shipsync node, one tick per doStep.
 
-An FMU built by :mod:`shipsync.fmi.export` holds this module's class (``resources/shipsync_fmu.py``
+An FMU built by :mod:`shipsync.fmi.export` holds this module's class (``resources/shipsync_NODE.py``
 subclasses :class:`NodeSlave`), the scenario (``resources/scenario.toml``, bases merged in) and which node
 it is (``resources/shipsync_fmu.json``). It runs in any FMI 2.0 co-simulation master whose process has a
 Python with shipsync installed (pythonfmu embeds the interpreter it finds).

@@ -293,3 +293,39 @@ def test_the_system_in_libcosim_reproduces_sim_message_for_message(system: Path,
                     assert a == b, (key, k, v.name, a, b)
     assert compared > 50_000
     assert worst <= 1e-9, worst  # measured: 0.0, bit for bit
+
+
+@pytest.mark.slow
+def test_the_exported_fmu_state_restores_and_serializes(system: Path) -> None:
+    """getFMUstate after 10 ticks, 10 more, back to the state (and through serialize/deserialize), the same
+    10 again: the same outputs to the bit."""
+    code = f"""
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+p = "{system / 'plant-supply.fmu'}"
+md = read_model_description(p)
+refs = [v.valueReference for v in md.modelVariables if v.causality == "output" and v.type == "Real"]
+tau = [v.valueReference for v in md.modelVariables if v.name.startswith("cmd_supply.tau.")]
+seq = [v.valueReference for v in md.modelVariables if v.name == "cmd_supply.seq"]
+f = FMU2Slave(guid=md.guid, unzipDirectory=extract(p), modelIdentifier=md.coSimulation.modelIdentifier)
+f.instantiate(); f.setupExperiment(startTime=0.0); f.enterInitializationMode(); f.exitInitializationMode()
+def run(k0):
+    out = []
+    for k in range(k0, k0 + 10):
+        f.setReal(tau, [1.0e4 * (k % 3), -2.0e3, 1.0e5]); f.setInteger(seq, [k + 1])
+        f.doStep(k * 0.1, 0.1)
+        out.append(f.getReal(refs))
+    return out
+run(0)
+state = f.getFMUstate()
+a = run(10)
+f.setFMUstate(state)
+b = run(10)
+blob = f.serializeFMUstate(f.getFMUstate())
+c = run(20)
+f.setFMUstate(f.deSerializeFMUstate(blob))
+d = run(20)
+print(a == b and c == d and a != c and len(a[0]) == len(refs) > 10)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip().splitlines()[-1:] == ["True"], r.stdout[-2000:] + r.stderr[-2000:]

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -148,3 +148,63 @@ def gather(key: str, values: Sequence[Any]) -> dict[str, Any]:
             vec.setdefault(v.field, [0.0, 0.0, 0.0])[v.index] = x
     out.update((f, (c[0], c[1], c[2])) for f, c in vec.items())
     return out
+
+
+# --- the hot path: a key's variables at fixed positions of one flat value list ----------------------
+
+def reader(key: str, positions: dict[str, int]) -> Callable[[Sequence[Any], dict[str, Any]], Any]:
+    """A function ``(values, extra) → message on key``, taking each variable named in ``positions``
+    (name → index into ``values``) and ``extra``'s fields on top; :func:`gather` + :func:`build`,
+    with the layout worked out once."""
+    cls = MESSAGES[kind_for_suffix(key)]
+    names = {f.name for f in dataclasses.fields(cls)}
+    fixed: dict[str, Any] = {}
+    if "source" in names:
+        fixed["source"] = producer_of(key) or ""
+    if "ship" in names:
+        fixed["ship"] = key.partition("/")[2]
+    scalars: list[tuple[str, int, bool]] = []
+    vectors: dict[str, list[int]] = {}
+    for v in variables(key):
+        p = positions.get(v.name)
+        if p is None:
+            continue
+        if v.index is None:
+            scalars.append((v.field, p, v.type == "Boolean"))
+        else:
+            vectors.setdefault(v.field, [-1, -1, -1])[v.index] = p
+    vecs = tuple((f, a, b, c) for f, (a, b, c) in vectors.items())
+    if any(-1 in (a, b, c) for _, a, b, c in vecs):
+        raise ValueError(f"{key}: a 3-vector needs all of its components")
+
+    def make(values: Sequence[Any], extra: dict[str, Any]) -> Any:
+        kw = {f: (bool(values[p]) if boolean else values[p]) for f, p, boolean in scalars}
+        for f, a, b, c in vecs:
+            kw[f] = (values[a], values[b], values[c])
+        kw.update(fixed)
+        kw.update(extra)
+        return cls(**kw)
+
+    return make
+
+
+def writer(key: str, positions: dict[str, int]) -> Callable[[Any, list[Any]], None]:
+    """A function ``(message, values)`` that writes the message's variables named in ``positions`` (name →
+    index) into ``values``; :func:`flatten`, with the layout worked out once."""
+    scalars = tuple((v.field, p) for v in variables(key)
+                    if v.index is None and (p := positions.get(v.name)) is not None)
+    vectors: dict[str, list[tuple[int, int]]] = {}
+    for v in variables(key):
+        if v.index is not None and (p := positions.get(v.name)) is not None:
+            vectors.setdefault(v.field, []).append((v.index, p))
+    vecs = tuple((f, tuple(ip)) for f, ip in vectors.items())
+
+    def put(msg: Any, values: list[Any]) -> None:
+        for f, p in scalars:
+            values[p] = getattr(msg, f)
+        for f, ip in vecs:
+            x = getattr(msg, f)
+            for i, p in ip:
+                values[p] = x[i]
+
+    return put

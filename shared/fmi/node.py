@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from shipsync.errors import UserError
-from shipsync.fmi.names import Variable, build, gather, published, variables
+from shipsync.fmi.names import Variable, published, reader, variables
 from shipsync.nodes.registry import NodeContext
 from shipsync.wire.contract import pose_msg
 
@@ -59,8 +59,10 @@ def load_map(raw: Any, where: str) -> dict[str, str]:
     return dict(raw)
 
 
-class _Group:
-    """The FMU's variables of one type on one key, as ctypes arrays made once (the hot path)."""
+class _Block:
+    """All the FMU's variables of one type in one direction, as one ctypes array of value references and one
+    of values, made once: one fmi2Set/fmi2Get call per type and tick (each call is a C → Python round trip
+    in a Python FMU)."""
 
     def __init__(self, kind: str, refs: list[int]) -> None:
         self.kind, self.n = kind, len(refs)
@@ -131,6 +133,7 @@ class FmuNode:
                     raise FmuError(f"{self.name}: output {fv.name!r} is {fv.type}, {v.name} needs {v.type}")
                 pairs.append((v, fv))
             self._out.append((key, pairs))
+        self._has_stamp = {key: any(v.field == "stamp" for v, _ in pairs) for key, pairs in self._out}
         self.publish_pose = any(o.startswith("pose/") for o in self.outputs)
         self.fmu: Any = None
         self.k = -1
@@ -178,6 +181,11 @@ class FmuNode:
         self._call("enterInitializationMode", self.fmu.enterInitializationMode)
         self._call("exitInitializationMode", self.fmu.exitInitializationMode)
         dll = self.fmu.dll
+        if (md.generationTool or "").startswith("PythonFMU"):
+            # A Python FMU takes the GIL inside every call (PyGILState_Ensure), so ctypes' release of it around
+            # the call is a hand-over for nothing, ~5 µs a call: call its functions holding the GIL (the same
+            # library, loaded as a PyDLL). A native FMU keeps the usual calls, which let other threads run.
+            dll = ctypes.PyDLL(dll._name)
         comp = self.fmu.component
         self._comp = comp
         self._set = {t: getattr(dll, f"fmi2Set{t}") for t in ("Real", "Integer", "Boolean")}
@@ -186,23 +194,39 @@ class FmuNode:
         self._do.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
         for f in (*self._set.values(), *self._get.values()):
             f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
-        self._ins = [(key, *self._groups(pairs)) for key, pairs in self._in]
-        self._outs = [(key, *self._groups(pairs)) for key, pairs in self._out]
+        # inputs: per type one block; per key its variables' (field, component, block, slot) and seq's slot
+        self._in_blocks, self._ins = self._layout(self._in)
+        self._out_blocks, outs = self._layout(self._out)
+        # outputs: read into one flat list (the blocks one after the other), a reader per key over it
+        offset, base = 0, {}
+        for blk in self._out_blocks:
+            base[blk.kind], offset = offset, offset + blk.n
+        self._flat: list[Any] = [0] * offset
+        self._outs = []
+        for key, slots, seq in outs:
+            pos = {v.name: base[blk.kind] + j for v, blk, j in slots}
+            self._outs.append((key, reader(key, pos), None if seq is None else base[seq[0].kind] + seq[1]))
 
     @staticmethod
-    def _groups(pairs: list[tuple[Variable, Any]]) -> tuple[list[tuple[_Group, list[int]]], tuple[Variable, ...],
-                                                            int | None]:
-        """Per FMI type: (the ctypes arrays, the positions of their variables among the key's); the key's
-        variables (:func:`variables`); the position of ``seq`` (None: the FMU has none)."""
-        full = variables(pairs[0][0].key) if pairs else ()
-        pos = {v.name: i for i, v in enumerate(full)}
-        groups = []
-        for kind in ("Real", "Integer", "Boolean"):
-            mine = [(pos[v.name], fv.valueReference) for v, fv in pairs if v.type == kind]
-            if mine:
-                groups.append((_Group(kind, [r for _, r in mine]), [i for i, _ in mine]))
-        seq = next((pos[v.name] for v, _ in pairs if v.field == "seq"), None)
-        return groups, full, seq
+    def _layout(pairs_by_key: list[tuple[str, list[tuple[Variable, Any]]]]) -> tuple[
+            list[_Block], list[tuple[str, list[tuple[Variable, _Block, int]], tuple[_Block, int] | None]]]:
+        """The blocks (one per FMI type present) and, per key, each variable's (Variable, block, slot) and
+        the slot of its ``seq`` (None: the FMU has none)."""
+        refs: dict[str, list[int]] = {"Real": [], "Integer": [], "Boolean": []}
+        where: list[tuple[str, list[tuple[Variable, str, int]]]] = []
+        for key, pairs in pairs_by_key:
+            mine = []
+            for v, fv in pairs:
+                mine.append((v, v.type, len(refs[v.type])))
+                refs[v.type].append(fv.valueReference)
+            where.append((key, mine))
+        blocks = {kind: _Block(kind, r) for kind, r in refs.items() if r}
+        out = []
+        for key, mine in where:
+            slots = [(v, blocks[kind], j) for v, kind, j in mine]
+            seq = next(((blk, j) for v, blk, j in slots if v.field == "seq"), None)
+            out.append((key, slots, seq))
+        return list(blocks.values()), out
 
     def _call(self, what: str, fn: Any) -> Any:
         try:
@@ -236,51 +260,44 @@ class FmuNode:
             self._start()
         else:
             comp = self._comp
-            for key, groups, order, seq in self._ins:
+            for key, slots, seq in self._ins:
                 msg = inbox.get(key)
-                if msg is None and seq is None:
+                if msg is None:  # nothing published yet: seq 0 says so, the rest stays
+                    if seq is not None:
+                        seq[0].vals[seq[1]] = 0
                     continue
-                for g, idx in groups:
-                    vals = g.vals
-                    for j, i in enumerate(idx):
-                        v = order[i]
-                        if msg is None:  # nothing published yet: seq 0 says so, the rest stays
-                            if v.field == "seq":
-                                vals[j] = 0
-                            continue
-                        x = getattr(msg, v.field)
-                        vals[j] = x if v.index is None else x[v.index]
-                    if self._set[g.kind](comp, g.refs, g.n, g.vals) > 1:
-                        raise FmuError(f"{self.name}: fmi2Set{g.kind} of {key} at tick {k} failed{self._why()}")
+                for v, blk, j in slots:
+                    x = getattr(msg, v.field)
+                    blk.vals[j] = x if v.index is None else x[v.index]
+            for blk in self._in_blocks:
+                if self._set[blk.kind](comp, blk.refs, blk.n, blk.vals) > 1:
+                    raise FmuError(f"{self.name}: fmi2Set{blk.kind} of {', '.join(self.inputs)} at tick {k} "
+                                   f"failed{self._why()}")
             status = self._do(comp, (k - 1) * self.dt, self.dt, 1)
             if status > 1:
                 raise FmuError(f"{self.name}: fmi2DoStep at t = {(k - 1) * self.dt:g} s (tick {k}) failed "
                                f"with status {status}{self._why()}")
         self.k = k
-        out: list[tuple[str, Any]] = []
         comp = self._comp
-        for key, groups, order, seq in self._outs:
-            values: list[Any] = [None] * len(order)
-            for g, idx in groups:
-                if self._get[g.kind](comp, g.refs, g.n, g.vals) > 1:
-                    raise FmuError(f"{self.name}: fmi2Get{g.kind} of {key} at tick {k} failed{self._why()}")
-                vals = g.vals
-                for j, i in enumerate(idx):
-                    values[i] = bool(vals[j]) if g.kind == "Boolean" else vals[j]
+        flat, at = self._flat, 0
+        for blk in self._out_blocks:
+            if self._get[blk.kind](comp, blk.refs, blk.n, blk.vals) > 1:
+                raise FmuError(f"{self.name}: fmi2Get{blk.kind} of {', '.join(self.outputs)} at tick {k} "
+                               f"failed{self._why()}")
+            flat[at:at + blk.n] = blk.vals
+            at += blk.n
+        out: list[tuple[str, Any]] = []
+        for key, make, seq in self._outs:
             if seq is not None:
-                s = values[seq]
+                s = flat[seq]
                 if s <= 0 or s == self.last.get(key):
                     continue  # nothing new on the key this tick
                 self.last[key] = s
+                msg = make(flat, {} if self._has_stamp[key] else {"stamp": k * self.dt})
             else:
                 s = self.seq[key] = self.seq.get(key, 0) + 1
-            fields = gather(key, values)
-            fields.setdefault("stamp", k * self.dt)
-            fields["seq"] = s
-            msg = build(key, fields)
+                msg = make(flat, {"seq": s} if self._has_stamp[key] else {"seq": s, "stamp": k * self.dt})
             out.append((key, msg))
             if self.publish_pose and key.startswith("state/"):
                 out.append((f"pose/{key.partition('/')[2]}", pose_msg(msg)))
         return out
-
-

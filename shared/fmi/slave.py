@@ -15,8 +15,11 @@ the inbox).
 from __future__ import annotations
 
 import base64
+import io
 import json
 import pickle
+import types
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 from xml.etree.ElementTree import Element, SubElement
@@ -25,14 +28,26 @@ from pythonfmu import Fmi2Causality, Fmi2Slave
 from pythonfmu.enums import Fmi2Initial, Fmi2Status, Fmi2Variability
 from pythonfmu.variables import Boolean, Integer, Real
 from shipsync.config.scenario import load_scenario
-from shipsync.fmi.names import UNITS, Variable, build, flatten, gather, published, variables
+from shipsync.fmi.names import UNITS, Variable, prefix, published, reader, variables, writer
 from shipsync.nodes.graph import NODES
 from shipsync.nodes.registry import build_node
+from shipsync.ship import rk4
 
 CONFIG = "shipsync_fmu.json"
 SCENARIO = "scenario.toml"
 _KINDS = {"Real": Real, "Integer": Integer, "Boolean": Boolean}
 _ZERO = {"Real": 0.0, "Integer": 0, "Boolean": False}
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles the nodes' unrolled RK4 kernels (compiled closures, :func:`shipsync.ship.rk4.build`) as the
+    recipe that builds them again."""
+
+    def reducer_override(self, obj: Any) -> Any:
+        recipe = getattr(obj, "recipe", None) if isinstance(obj, types.FunctionType) else None
+        if recipe is not None:
+            return rk4.build, recipe
+        return NotImplemented
 
 
 class NodeSlave(Fmi2Slave):
@@ -46,92 +61,142 @@ class NodeSlave(Fmi2Slave):
         self.modelName = cfg["model"]
         self.description = f"shipsync node {self.node_name} ({NODES[self.node_name].role}), scenario {cfg['scenario']}"
         self.sc = load_scenario(res / SCENARIO)
-        self.seed = self.sc.seed
-        self.dt = self.sc.dt
-        self.tick_hz = self.sc.tick_hz
-        self.duration_s = self.sc.duration_s
         self.node = build_node(self.node_name, self.sc)  # its inputs can depend on the scenario (the law)
+        self._dt = self.sc.dt  # (not "dt": pythonfmu would make an attribute of the variable's name settable)
         self.k = -1
         self.units: dict[str, str] = {}
+        # every variable's value at its value reference: the getters and setters, and the fast get/set below
+        self.v: list[Any] = []
         self.register_variable(Integer("seed", causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
-                                       description="random seed of the node's streams (the scenario's)"))
+                                       description="random seed of the node's streams (the scenario's)",
+                                       getter=lambda: self.v[0], setter=lambda x: self.v.__setitem__(0, x)))
+        self.v.append(self.sc.seed)
         for name, what in (("dt", "tick (communication step), s"), ("tick_hz", "ticks per second"),
                            ("duration_s", "the scenario's duration (the helm's plan covers it), s")):
+            i = len(self.v)
             self.register_variable(Real(name, causality=Fmi2Causality.calculatedParameter,
                                         variability=Fmi2Variability.fixed, initial=Fmi2Initial.calculated,
-                                        description=f"{what}; fixed by the scenario the FMU was exported with"))
+                                        description=f"{what}; fixed by the scenario the FMU was exported with",
+                                        getter=lambda i=i: self.v[i]))
+            self.v.append(float(getattr(self.sc, name)))
             self.units[name] = {"dt": "s", "duration_s": "s"}.get(name, "")
-        self.ins: dict[str, list[Any]] = {}
-        self.outs: dict[str, list[Any]] = {}
+        # inputs: (key, the position of its seq, the message from the values); outputs: the values from a message
+        self.ins: list[tuple[str, int, Callable[[Any, dict[str, Any]], Any]]] = []
+        self.outs: dict[str, Callable[[Any, list[Any]], None]] = {}
         for key in self.node.inputs:
-            self.ins[key] = self._register(key, Fmi2Causality.input)
+            pos = self._register(key, Fmi2Causality.input)
+            self.ins.append((key, pos[f"{prefix(key)}.seq"], reader(key, pos)))
         for key in published(self.node.outputs):
-            self.outs[key] = self._register(key, Fmi2Causality.output)
+            self.outs[key] = writer(key, self._register(key, Fmi2Causality.output))
+        self.kinds = {t: frozenset(vr for vr, var in self.vars.items() if isinstance(var, cls))
+                      for t, cls in _KINDS.items()}
+        self.writable = frozenset(vr for vr, var in self.vars.items() if var.setter is not None)
 
-    def _register(self, key: str, causality: Fmi2Causality) -> list[Any]:
-        vs = variables(key)
-        vals: list[Any] = [_ZERO[v.type] for v in vs]
-        for i, v in enumerate(vs):
-            self._add(v, causality, vals, i)
-        return vals
+    def _register(self, key: str, causality: Fmi2Causality) -> dict[str, int]:
+        pos: dict[str, int] = {}
+        for v in variables(key):
+            i = pos[v.name] = len(self.v)
+            self.v.append(_ZERO[v.type])
+            self._add(v, causality, i)
+        return pos
 
-    def _add(self, v: Variable, causality: Fmi2Causality, vals: list[Any], i: int) -> None:
+    def _add(self, v: Variable, causality: Fmi2Causality, i: int) -> None:
         # discrete: a value changes at communication points only, once per tick
+        vals = self.v
         kw: dict[str, Any] = {"causality": causality, "description": v.description,
                               "variability": Fmi2Variability.discrete, "getter": lambda: vals[i]}
         if causality == Fmi2Causality.input:
             kw["setter"] = lambda x: vals.__setitem__(i, x)
         else:
             kw["initial"] = Fmi2Initial.calculated
-        self.register_variable(_KINDS[v.type](v.name, **kw), nested=False)
+        var = _KINDS[v.type](v.name, **kw)
+        self.register_variable(var, nested=False)
+        assert var.value_reference == i, "a value reference is the variable's place in self.v"
         if v.unit:
             self.units[v.name] = v.unit
+
+    # --- get and set: pythonfmu calls these once per type and direction with all the references; the
+    # defaults go through a getter (a lambda) per variable with a type check each, ~4x the time
+
+    def _check(self, kind: str, vrs: list[int], setting: bool = False) -> None:
+        if not self.kinds[kind].issuperset(vrs):
+            raise TypeError(f"a value reference of {vrs} is not of type {kind}")
+        if setting and not self.writable.issuperset(vrs):
+            raise TypeError(f"a value reference of {vrs} cannot be set")
+
+    def get_real(self, vrs: list[int]) -> list[float]:
+        self._check("Real", vrs)
+        return list(map(self.v.__getitem__, vrs))
+
+    def get_integer(self, vrs: list[int]) -> list[int]:
+        self._check("Integer", vrs)
+        return list(map(self.v.__getitem__, vrs))
+
+    def get_boolean(self, vrs: list[int]) -> list[bool]:
+        self._check("Boolean", vrs)
+        return list(map(self.v.__getitem__, vrs))
+
+    def set_real(self, vrs: list[int], values: list[float]) -> None:
+        self._check("Real", vrs, True)
+        v = self.v
+        for vr, x in zip(vrs, values, strict=True):
+            v[vr] = x
+
+    def set_integer(self, vrs: list[int], values: list[int]) -> None:
+        self._check("Integer", vrs, True)
+        v = self.v
+        for vr, x in zip(vrs, values, strict=True):
+            v[vr] = x
+
+    def set_boolean(self, vrs: list[int], values: list[bool]) -> None:
+        self._check("Boolean", vrs, True)
+        v = self.v
+        for vr, x in zip(vrs, values, strict=True):
+            v[vr] = bool(x)
 
     # --- the FMI calls ---------------------------------------------------------------------------------
 
     def exit_initialization_mode(self) -> None:
-        if self.seed != self.sc.seed:
-            self.sc = self.sc.with_overrides(seed=int(self.seed))
+        if self.v[0] != self.sc.seed:
+            self.sc = self.sc.with_overrides(seed=int(self.v[0]))
             self.node = build_node(self.node_name, self.sc)
         self.k = 0
         self._publish(self.node.step(0, {}))
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        if abs(step_size - self.dt) > 1e-9 * self.dt:
+        if abs(step_size - self._dt) > 1e-9 * self._dt:
             self.log(f"{self.modelName}: communication step {step_size!r} s: this FMU steps the scenario's dt = "
-                     f"{self.dt!r} s only", Fmi2Status.error)
+                     f"{self._dt!r} s only", Fmi2Status.error)
             return False
         k = self.k + 1
-        if abs(current_time - (k - 1) * self.dt) > 1e-6 * self.dt:
-            self.log(f"{self.modelName}: doStep at t = {current_time!r} s, expected {(k - 1) * self.dt!r} s "
+        if abs(current_time - (k - 1) * self._dt) > 1e-6 * self._dt:
+            self.log(f"{self.modelName}: doStep at t = {current_time!r} s, expected {(k - 1) * self._dt!r} s "
                      f"(tick {k}): steps must follow one another from t = 0", Fmi2Status.error)
             return False
-        inbox: dict[str, Any] = {}
-        for key, vals in self.ins.items():
-            if vals[1] > 0:  # seq: something was published on the key
-                inbox[key] = build(key, gather(key, vals))
+        v = self.v
+        inbox = {key: make(v, {}) for key, seq, make in self.ins if v[seq] > 0}  # seq 0: nothing published yet
         self.k = k
         self._publish(self.node.step(k, inbox))
         return True
 
     def _publish(self, out: list[tuple[str, Any]]) -> None:
         for key, msg in out:
-            vals = self.outs.get(key)
-            if vals is not None:
-                vals[:] = flatten(key, msg)
+            put = self.outs.get(key)
+            if put is not None:
+                put(msg, self.v)
 
     # --- state save and restore: the whole node, pickled (JSON-safe, so serializable too) --------------
 
     def _get_fmu_state(self) -> dict[str, Any]:
-        blob = pickle.dumps((self.node, self.sc, self.k, self.seed, self.ins, self.outs))
+        buf = io.BytesIO()
+        _Pickler(buf).dump((self.node, self.sc, self.k, self.v))
+        blob = buf.getvalue()
         return {"shipsync": base64.b64encode(blob).decode("ascii")}
 
     def _set_fmu_state(self, state: dict[str, Any]) -> None:
-        node, sc, k, seed, ins, outs = pickle.loads(base64.b64decode(state["shipsync"]))
-        self.node, self.sc, self.k, self.seed = node, sc, k, seed
-        for mine, saved in ((self.ins, ins), (self.outs, outs)):
-            for key, vals in mine.items():
-                vals[:] = saved[key]  # in place: the variables' getters hold these lists
+        node, sc, k, v = pickle.loads(base64.b64decode(state["shipsync"]))
+        self.node, self.sc, self.k = node, sc, k
+        self.v[:] = v  # in place: the getters, setters and readers hold this list
 
     # --- the model description: units, and the initial unknowns pythonfmu leaves out ------------------
 

@@ -49,4 +49,6 @@ def build(name: str, source: str, constants: Mapping[str, Any]) -> Callable[...,
     scope: dict[str, Any] = {}
     body = textwrap.indent(textwrap.dedent(source).strip("\n"), "    ")
     exec(f"def _make({', '.join(constants)}):\n{body}\n    return {name}\n", scope)
-    return scope["_make"](**constants)
+    kernel = scope["_make"](**constants)
+    kernel.recipe = (name, source, dict(constants))  # to rebuild it: a compiled closure does not pickle
+    return kernel

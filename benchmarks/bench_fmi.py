@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -71,6 +72,11 @@ print(json.dumps(run_system(sc, Path(sys.argv[1]))))
 """
 
 
+def _children_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _py(code: str, *args: str, timeout: float = 900) -> str:
     r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=timeout,
                        check=True)
@@ -78,10 +84,12 @@ def _py(code: str, *args: str, timeout: float = 900) -> str:
 
 
 def _sim(duration: float, out: Path, *extra: str) -> dict:
+    """``shipsync sim``'s metrics, with the CPU seconds of its process (start-up included) as ``cpu_s``."""
+    cpu = _children_cpu_s()
     subprocess.run([sys.executable, "-m", "shipsync.services.cli", "sim", "paper", "--duration", repr(duration),
                     "--out", str(out), "--no-report", "--quiet", *extra], check=True, timeout=900,
                    capture_output=True)
-    return json.loads((out / "metrics.json").read_text())
+    return {**json.loads((out / "metrics.json").read_text()), "cpu_s": _children_cpu_s() - cpu}
 
 
 def main() -> None:
@@ -117,7 +125,9 @@ def main() -> None:
         # the whole system in libcosim, beside sim (with its MCAP, and without, which is like for like)
         export_system(paper.with_overrides(duration_s=duration), d / "system")
         fmus = len(list((d / "system").glob("*.fmu")))
+        cpu = _children_cpu_s()
         cosim = json.loads(_py(_COSIM, str(d / "system"), repr(duration)))
+        cosim["cpu_s"] = _children_cpu_s() - cpu
         sim = _sim(duration, d / "sim")
         sim_bare = _sim(duration, d / "sim-bare", "--no-mcap")
         load.append(os.getloadavg()[0])
@@ -137,6 +147,11 @@ def main() -> None:
             "libcosim_wall_s": cosim["wall_s"], "libcosim_realtime_factor": cosim["realtime_factor"],
             "sim_wall_s": sim["wall_s"], "sim_realtime_factor": sim["realtime_factor"],
             "sim_no_mcap_wall_s": sim_bare["wall_s"], "sim_no_mcap_realtime_factor": sim_bare["realtime_factor"],
+            # CPU seconds of each whole process (interpreter start-up and, for libcosim, loading 8 FMUs included):
+            # what the run costs whatever else the machine is doing
+            "libcosim_cpu_s": cosim["cpu_s"], "sim_cpu_s": sim["cpu_s"], "sim_no_mcap_cpu_s": sim_bare["cpu_s"],
+            "libcosim_realtime_factor_cpu": duration / cosim["cpu_s"],
+            "sim_realtime_factor_cpu": duration / sim["cpu_s"],
             "same_digest": cosim["state_digest"] == sim["state_digest"] == sim_bare["state_digest"],
             "final_error_xy_m": [cosim["final_error_xy_m"], sim["final_error_xy_m"]],
         },

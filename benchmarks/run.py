@@ -53,6 +53,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("batch", "bench_batch", "Campaign throughput: the batch engine", 1500),
     Bench("foxglove", "bench_foxglove", "What the Foxglove display channels cost `shipsync sim`", 900),
     Bench("campaign", "bench_campaign", "Campaign scaling: 1 and 2 workers", 1500),
+    Bench("fmi", "bench_fmi", "FMI: an FMU-backed plant, and the exported system in libcosim", 1200),
 )
 BUDGET_S = 30 * 60
 
@@ -317,6 +318,48 @@ def render_campaign(d: dict[str, Any]) -> Section:
                             verdict(d["speedup_wall"] >= d["target"]), "campaign"))
     s.figures.append(Figure("… on two free cores (CPU-time bound)", f3(d["speedup_on_two_free_cores"], "×"),
                             "(context)", "info", "campaign"))
+    return s
+
+
+def render_fmi(d: dict[str, Any]) -> Section:
+    s = Section("FMI: an FMU-backed plant, and the exported system in libcosim")
+    s.body += [
+        f"plant-supply stepped alone with a constant command, {d['ticks']:,} ticks after 200 of warm-up, CPU time "
+        f"of the stepping thread; the three plants alternate over {d['rounds']} rounds, each its own process "
+        "(medians):", "",
+    ]
+    nat = d["plant_native_us_per_step"]
+    s.body += table(["plant-supply", "µs per step", "× built-in"], [
+        ["built-in", f3(nat), "1"],
+        ["shipsync's plant exported (pythonfmu), via fmpy", f3(d["plant_exported_fmu_us_per_step"]),
+         f3(d["exported_fmu_over_native"], "×")],
+        ["mass–damper FMU (pythonfmu, tests/fmi), via fmpy", f3(d["plant_mass_damper_fmu_us_per_step"]),
+         f3(d["mass_damper_fmu_over_native"], "×")],
+    ])
+    for name, parts in d.get("where_it_goes_us", {}).items():
+        s.body += [f"Each FMI call of the {name.replace('_', '–')} FMU alone (µs): "
+                   + ", ".join(f"{label} {f3(x)}" for label, x in parts.items()) + ".", ""]
+    sy = d["system"]
+    s.body += [f"The {sy['fmus']} exported FMUs of `shipsync fmu system paper` in libcosim (libcosimpy, fixed step "
+               f"at dt, {f3(sy['steps'])} steps, {f3(sy['duration_s'])} simulated s) beside `shipsync sim`; "
+               f"same state digest: {f3(sy['same_digest'])}.", ""]
+    s.body += table(["", "wall s", "real-time factor", "process CPU s", "real-time factor on CPU"], [
+        ["libcosim, 8 FMUs", f3(sy["libcosim_wall_s"]), f3(sy["libcosim_realtime_factor"], "×"),
+         f3(sy.get("libcosim_cpu_s")), f3(sy.get("libcosim_realtime_factor_cpu"), "×")],
+        ["`shipsync sim` (MCAP)", f3(sy["sim_wall_s"]), f3(sy["sim_realtime_factor"], "×"),
+         f3(sy.get("sim_cpu_s")), f3(sy.get("sim_realtime_factor_cpu"), "×")],
+        ["`shipsync sim --no-mcap`", f3(sy["sim_no_mcap_wall_s"]), f3(sy["sim_no_mcap_realtime_factor"], "×"),
+         f3(sy.get("sim_no_mcap_cpu_s")), ""],
+    ])
+    s.figures.append(Figure("FMU-backed plant (shipsync's own, exported) per step vs the built-in",
+                            f3(d["exported_fmu_over_native"], "×"), "≤ 3×",
+                            verdict(d["exported_fmu_over_native"] <= d["target_ratio"]), "fmi"))
+    s.figures.append(Figure("FMU-backed plant (mass–damper FMU) per step vs the built-in",
+                            f3(d["mass_damper_fmu_over_native"], "×"), "≤ 3×",
+                            verdict(d["mass_damper_fmu_over_native"] <= d["target_ratio"]), "fmi"))
+    s.figures.append(Figure("exported system in libcosim, real-time factor (beside `shipsync sim`)",
+                            f"{f3(sy['libcosim_realtime_factor'], '×')} (sim {f3(sy['sim_realtime_factor'], '×')})",
+                            "reported; same digest", verdict(bool(sy["same_digest"])), "fmi"))
     return s
 
 
@@ -671,7 +714,7 @@ def render_generic(title: str, d: Any) -> Section:
 RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
     "sim": render_sim, "bus": render_bus, "dora": render_dora, "logging": render_logging, "view": render_view,
     "memory": render_memory, "batch": render_batch, "foxglove": render_foxglove, "campaign": render_campaign,
-    "live": render_live,
+    "live": render_live, "fmi": render_fmi,
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {
@@ -689,6 +732,8 @@ EXPECTED: dict[str, list[tuple[str, str]]] = {
     "memory": [("`shipsync sim` max RSS, 24 h vs 1 h", "flat (≤ +10 %)")],
     "batch": [("batch engine on paper, B ≥ 1000, per core vs the scalar engine", "≥ 50×")],
     "campaign": [("campaign throughput, 2 workers / 1 worker (wall)", "≥ 1.8×")],
+    "fmi": [("FMU-backed plant (shipsync's own, exported) per step vs the built-in", "≤ 3×"),
+            ("exported system in libcosim, real-time factor (beside `shipsync sim`)", "reported; same digest")],
 }
 
 

@@ -3,8 +3,9 @@
 - ``shipsync fmu export NODE --scenario S -o NODE.fmu``: one node (plant-main, plant-supply, sensor-main,
   sensor-supply, observer, controller, helm) as an FMU;
 - ``shipsync fmu system S -o DIR``: every node's FMU and ``DIR/OspSystemStructure.xml`` wiring them as the
-  dataflow graph;
-- ``shipsync fmu run DIR --scenario S``: that system in libcosim (libcosimpy), with ``shipsync sim``'s metrics.
+  dataflow graph, and the same as SSP (``DIR/SystemStructure.ssd``);
+- ``shipsync fmu run DIR --scenario S [--ssp]``: that system in libcosim (libcosimpy), with ``shipsync sim``'s
+  metrics.
 """
 
 from __future__ import annotations
@@ -23,12 +24,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     e.add_argument("node", help="plant-main, plant-supply, sensor-main, sensor-supply, observer, controller or helm")
     e.add_argument("--scenario", default="paper", help="a shipped scenario's name or a TOML file (default: paper)")
     e.add_argument("-o", "--out", type=Path, help="the FMU file (default: NODE.fmu)")
-    s = sub.add_parser("system", help="every node's FMU and an OspSystemStructure.xml connecting them")
+    s = sub.add_parser("system", help="every node's FMU, and an OspSystemStructure.xml and SSP SystemStructure.ssd "
+                                      "connecting them")
     s.add_argument("scenario", help="a shipped scenario's name or a TOML file")
     s.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     r = sub.add_parser("run", help="run a system written by `shipsync fmu system` in libcosim")
     r.add_argument("folder", type=Path)
     r.add_argument("--scenario", default="paper", help="the scenario it was exported from (for the metrics)")
+    r.add_argument("--ssp", action="store_true",
+                   help="load SystemStructure.ssd (SSP) instead of OspSystemStructure.xml")
     for q in (e, s, r):
         q.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
         q.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
@@ -49,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             from shipsync.fmi.osp import run_system
 
-            print(json.dumps(run_system(sc, args.folder), indent=2))
+            print(json.dumps(run_system(sc, args.folder, ssp=args.ssp), indent=2))
     except ImportError as exc:
         raise UserError(f"shipsync fmu needs the fmi extra (pip install 'shipsync[fmi]'): {exc}") from None
     return 0

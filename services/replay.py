@@ -74,7 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(needs privileges; default off)")
     parser.add_argument("--rerun", default=None, metavar="SERVICES",
                         help="regression replay: feed the recorded inputs to fresh SERVICES "
-                             "(comma-separated: observer, controller) in lockstep and compare their outputs")
+                             "(comma-separated: observer, controller, plant-main, plant-supply) in lockstep and "
+                             "compare their outputs")
     parser.add_argument("--tolerance", type=nonneg(finite=False), default=None, metavar="X",
                         help="with --rerun: exit 1 when a field differs by more than X or a message is unmatched")
     parser.add_argument("--insecure", action="store_true",
@@ -373,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-RERUNNABLE: tuple[str, ...] = ("observer", "controller")
+RERUNNABLE: tuple[str, ...] = ("observer", "controller", "plant-main", "plant-supply")
 
 
 def _services(text: str) -> list[str]:
@@ -426,12 +427,13 @@ class Regression:
     """Regression replay: fresh service processes fed with a recording's inputs, in lockstep.
 
     The recorded inputs of the re-run services (those no re-run service produces: ``meas/*`` for the
-    observer; ``est`` for the controller alone) are put back at the tick they were put originally:
-    exactly, from the recorded ``clock/ack/*`` when the recording is of a lockstep run; otherwise by the
-    nodes' timing (a measurement is put one tick after the state it samples, every other message at
-    the tick of its stamp; see ``shared/nodes/builtin.py``). This process is the lockstep clock and acknowledges
-    its own puts like a stepped service. The fresh outputs are compared with the recorded ones message by
-    message (matched by seq), field by field; identical code gives exactly 0.
+    observer; ``est`` for the controller alone; ``cmd/*`` and the other ship's ``state/*`` for a plant) are
+    put back at the tick they were put originally: exactly, from the recorded ``clock/ack/*`` when the
+    recording is of a lockstep run; otherwise by the nodes' timing (a measurement is put one tick after
+    the state it samples, every other message at the tick of its stamp; see ``shared/nodes/builtin.py``).
+    This process is the lockstep clock and acknowledges its own puts like a stepped service. The fresh
+    outputs are compared with the recorded ones message by message (matched by seq), field by field;
+    identical code gives exactly 0.
     """
 
     SELF = "replay"
@@ -447,7 +449,7 @@ class Regression:
         nodes = {s: build_node(s, self.sc) for s in services}
         produced = {o for n in nodes.values() for o in n.outputs}
         self.feed_keys = sorted({i for n in nodes.values() for i in n.inputs} - produced)
-        self.out_keys = sorted(produced)
+        self.out_keys = sorted(k for k in produced if not k.startswith("pose/"))  # pose/*: state/* again, for viewers
         have = {ch.suffix for ch in rec.channels.values()}
         lacking = [k for k in (*self.feed_keys, *self.out_keys) if k not in have]
         if lacking:

@@ -61,12 +61,16 @@ def test_every_exported_fmu_validates_and_the_system_follows_the_graph(system: P
     assert by["cmd_supply.tau.x"].causality == "input" and by["cmd_supply.tau.yaw"].unit == "N.m"
     assert by["state_supply.eta.x"].causality == "output" and by["state_supply.nu.yaw"].unit == "rad/s"
     xml = (system / "OspSystemStructure.xml").read_text()
+    ssd = (system / "SystemStructure.ssd").read_text()
     # one connection per variable of every input a stepped node of the graph reads (state, meas, est, cmd, …)
     from shipsync.fmi.names import variables
     from shipsync.nodes.graph import GRAPH
 
     want = sum(len(variables(i)) for n in GRAPH if n.stepped for i in n.inputs)
     assert want > 100 and xml.count("<VariableConnection>") == want
+    assert ssd.count("<ssd:Connection ") == want
+    assert '<ssd:Connection startElement="controller" startConnector="cmd_supply.tau.x" endElement="plant-supply" ' \
+        'endConnector="cmd_supply.tau.x" />' in ssd
     assert '<Variable simulator="controller" name="cmd_supply.tau.x" />' in xml
 
 
@@ -249,7 +253,8 @@ from shipsync.fmi.osp import run_system
 sc = load_scenario("paper").with_overrides(duration_s=float(sys.argv[2]))
 trace = {}
 metrics = run_system(sc, Path(sys.argv[1]), trace=trace)
-Path(sys.argv[3]).write_text(json.dumps({"metrics": metrics, "trace": trace}))
+ssp = run_system(sc, Path(sys.argv[1]), ssp=True)  # the same system from SystemStructure.ssd
+Path(sys.argv[3]).write_text(json.dumps({"metrics": metrics, "ssp": ssp, "trace": trace}))
 """
 
 
@@ -272,6 +277,7 @@ def test_the_system_in_libcosim_reproduces_sim_message_for_message(system: Path,
     assert got["metrics"]["state_digest"] == native["state_digest"]
     assert got["metrics"]["final_error_xy_m"] == native["final_error_xy_m"]
     assert got["metrics"]["min_separation_m"] == native["min_separation_m"]
+    assert got["ssp"]["state_digest"] == native["state_digest"]
     keys = {o for n in STEPPED for o in NODES[n].outputs if not o.startswith("pose/")}
     assert set(got["trace"]) == keys
     logged: dict[tuple[str, int], list] = {}
@@ -329,3 +335,38 @@ print(a == b and c == d and a != c and len(a[0]) == len(refs) > 10)
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.stdout.strip().splitlines()[-1:] == ["True"], r.stdout[-2000:] + r.stderr[-2000:]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_an_fmu_plant_runs_as_its_own_process_in_up_lockstep_real_time_and_replay_rerun(
+        system: Path, tmp_path: Path) -> None:
+    """``--node plant-supply=fmu:…`` in ``up``: the plant-supply service steps the FMU in its own process.
+    Lockstep gives sim's digest with the same FMU; ``replay --rerun plant-supply`` with it reproduces every
+    recorded state; real time keeps the ships apart."""
+    node = f"plant-supply=fmu:{system / 'plant-supply.fmu'}"
+    r0, sim = _sim(tmp_path / "sim", node)
+    assert r0.returncode == 0, r0.stderr
+    # (start-up on a loaded machine can take a while: ten processes import shipsync, one loads an FMU)
+    up = _run("up", "paper", "--duration", DURATION, "--clock", "lockstep", "--viewer", "none", "--node", node,
+              "--alive-timeout", "120", "--out", str(tmp_path / "up"), timeout=300)
+    assert up.returncode == 0, up.stderr[-3000:]
+    assert f"plant-supply runs fmu:{system / 'plant-supply.fmu'}" in up.stderr
+    assert "[plant-supply ] plant-supply: 601 steps" in up.stdout + up.stderr  # the service process's own line
+    lock = json.loads((tmp_path / "up" / "metrics.json").read_text())
+    assert lock["state_digest"] == sim["state_digest"]
+    rr = _run("replay", str(tmp_path / "up" / "run.mcap"), "--rerun", "plant-supply", "--node", node, "--json",
+              timeout=200)
+    assert rr.returncode == 0, rr.stderr[-3000:]
+    report = json.loads(rr.stdout.strip().splitlines()[-1])
+    assert set(report["keys"]) == {"state/supply"} and not report["unmatched"]
+    st = report["keys"]["state/supply"]
+    assert st["compared"] == 601 and st["only_recorded"] == 0 and st["only_fresh"] == 0
+    assert all(f["max_abs_diff"] == 0.0 for f in st["fields"].values())
+    rt = _run("up", "paper", "--duration", "30", "--clock", "realtime", "--speed", "10", "--viewer", "none",
+              "--allow-overruns", "--no-logger", "--node", node, "--alive-timeout", "120",
+              "--out", str(tmp_path / "rt"), timeout=240)
+    assert rt.returncode == 0, rt.stderr[-3000:]
+    assert "plant-supply runs fmu:" in rt.stderr
+    metrics = json.loads((tmp_path / "rt" / "metrics.json").read_text())
+    assert metrics["steps"] > 250 and metrics["min_separation_m"] > 35.0

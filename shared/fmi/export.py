@@ -13,7 +13,7 @@ import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
-from xml.etree.ElementTree import Element, SubElement, indent, tostring
+from xml.etree.ElementTree import Element, SubElement, indent, register_namespace, tostring
 
 from shipsync.config.scenario import Scenario, merged_table
 from shipsync.errors import UserError
@@ -41,6 +41,10 @@ class ShipsyncNode(NodeSlave):
 '''
 OSP_NS = "http://opensimulationplatform.com/MSMI/OSPSystemStructure"
 OSP_FILE = "OspSystemStructure.xml"
+SSD_FILE = "SystemStructure.ssd"  # SSP 1.0's system structure, the unpacked form of an .ssp beside the FMUs
+SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
+SSC_NS = "http://ssp-standard.org/SSP1/SystemStructureCommon"
+OSP_SSP_NS = "http://opensimulationplatform.com/SSP/OSPAnnotations"
 
 
 class ExportError(UserError):
@@ -177,13 +181,48 @@ def system_structure(sc: Scenario, fmus: dict[str, str]) -> str:
     return '<?xml version="1.0" encoding="utf-8"?>\n' + tostring(root, encoding="unicode") + "\n"
 
 
+def ssp_structure(sc: Scenario, fmus: dict[str, str]) -> str:
+    """``SystemStructure.ssd`` (SSP 1.0): the same system as :func:`system_structure`, every FMU a component
+    with its inputs and outputs as connectors, the same connections, the scenario's duration as the default
+    experiment and OSP's annotation for its fixed step (libcosim reads it; other SSP tools ignore it)."""
+    d, c = f"{{{SSD_NS}}}", f"{{{SSC_NS}}}"
+    register_namespace("ssd", SSD_NS)
+    register_namespace("ssc", SSC_NS)
+    register_namespace("osp", OSP_SSP_NS)
+    root = Element(d + "SystemStructureDescription", version="1.0", name=f"shipsync-{sc.name}")
+    system = SubElement(root, d + "System", name=f"shipsync-{sc.name}",
+                        description="shipsync's dataflow graph (shipsync.nodes.graph.GRAPH), one FMU per node")
+    elements = SubElement(system, d + "Elements")
+    for name, source in fmus.items():
+        node = build_node(name, sc)
+        comp = SubElement(elements, d + "Component", name=name, type="application/x-fmu-sharedlibrary",
+                          source=source)
+        conns = SubElement(comp, d + "Connectors")
+        for kind, keys in (("input", node.inputs), ("output", published(node.outputs))):
+            for key in keys:
+                for v in variables(key):
+                    SubElement(SubElement(conns, d + "Connector", name=v.name, kind=kind), c + v.type)
+    wires = SubElement(system, d + "Connections")
+    for src, sv, dst, dv in connections(sc, list(fmus)):
+        SubElement(wires, d + "Connection", startElement=src, startConnector=sv, endElement=dst, endConnector=dv)
+    ann = SubElement(SubElement(root, d + "DefaultExperiment", startTime="0.0", stopTime=repr(sc.duration_s)),
+                     d + "Annotations")
+    algo = SubElement(SubElement(ann, c + "Annotation", type="com.opensimulationplatform"),
+                      f"{{{OSP_SSP_NS}}}Algorithm")
+    SubElement(algo, f"{{{OSP_SSP_NS}}}FixedStepAlgorithm", baseStepSize=repr(sc.dt))
+    indent(root)
+    return '<?xml version="1.0" encoding="utf-8"?>\n' + tostring(root, encoding="unicode") + "\n"
+
+
 def export_system(sc: Scenario, out: Path) -> Path:
-    """Every stepped node's FMU in ``out`` and the ``OspSystemStructure.xml`` that connects them."""
+    """Every stepped node's FMU in ``out``, the ``OspSystemStructure.xml`` that connects them and the same
+    as SSP (``SystemStructure.ssd``)."""
     out.mkdir(parents=True, exist_ok=True)
     fmus = {}
     for node in STEPPED:
         export_fmu(sc, node, out / f"{node}.fmu")
         fmus[node] = f"{node}.fmu"
+    (out / SSD_FILE).write_text(ssp_structure(sc, fmus), encoding="utf-8")
     path = out / OSP_FILE
     path.write_text(system_structure(sc, fmus), encoding="utf-8")
     return path

@@ -202,7 +202,7 @@ class FmuNode:
         for blk in self._out_blocks:
             base[blk.kind], offset = offset, offset + blk.n
         self._flat: list[Any] = [0] * offset
-        self._outs = []
+        self._outs: list[tuple[str, Any, int | None]] = []  # key, its reader, the position of its seq
         for key, slots, seq in outs:
             pos = {v.name: base[blk.kind] + j for v, blk, j in slots}
             self._outs.append((key, reader(key, pos), None if seq is None else base[seq[0].kind] + seq[1]))
@@ -287,9 +287,9 @@ class FmuNode:
             flat[at:at + blk.n] = blk.vals
             at += blk.n
         out: list[tuple[str, Any]] = []
-        for key, make, seq in self._outs:
-            if seq is not None:
-                s = flat[seq]
+        for key, make, at_seq in self._outs:
+            if at_seq is not None:
+                s = flat[at_seq]
                 if s <= 0 or s == self.last.get(key):
                     continue  # nothing new on the key this tick
                 self.last[key] = s

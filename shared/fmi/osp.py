@@ -17,7 +17,7 @@ from typing import Any
 from shipsync.config.scenario import Scenario
 from shipsync.engine.metrics import MetricsAccumulator
 from shipsync.errors import UserError
-from shipsync.fmi.export import OSP_FILE
+from shipsync.fmi.export import OSP_FILE, SSD_FILE
 from shipsync.fmi.names import build, gather, variables
 from shipsync.fmi.slave import published
 from shipsync.nodes.graph import NODES, STEPPED
@@ -60,32 +60,35 @@ class _Probe:
 
 
 def run_system(sc: Scenario, folder: Path, *, steps: int | None = None,
-               trace: dict[str, list[tuple[int, list[Any]]]] | None = None) -> dict[str, Any]:
+               trace: dict[str, list[tuple[int, list[Any]]]] | None = None, ssp: bool = False) -> dict[str, Any]:
     """Step the system in ``folder`` for the scenario's ticks (or ``steps``); the metrics of ``shipsync sim``
     computed from the plants' states as libcosim's observer reads them after every step.
 
     ``trace``, when given, receives every message every simulator published from tick 1 on, key → [(tick,
     the values of :func:`variables`)], a message being a new ``seq`` (tick 0 is the scenario's initial
     condition, before libcosim's first observation). Reading all of them costs time: the real-time factor
-    is measured without it."""
+    is measured without it. ``ssp``: load the system from its SSP form (``SystemStructure.ssd``, whose
+    OSP annotation gives libcosim the fixed step) instead of ``OspSystemStructure.xml``."""
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimObserver import CosimObserver
 
-    if not (folder / OSP_FILE).is_file():
-        raise CosimError(f"{folder}: no {OSP_FILE} (write one with: shipsync fmu system SCENARIO -o {folder})")
+    structure = folder / (SSD_FILE if ssp else OSP_FILE)
+    if not structure.is_file():
+        raise CosimError(f"{folder}: no {structure.name} (write one with: shipsync fmu system SCENARIO -o {folder})")
     log_output_level(CosimLogLevel.WARNING)
     try:
-        ex = CosimExecution.from_osp_config_file(str(folder))
+        ex = (CosimExecution.from_ssp_file(str(folder)) if ssp else
+              CosimExecution.from_osp_config_file(str(folder)))
     except AssertionError as exc:
-        raise CosimError(f"{folder / OSP_FILE}: libcosim refused it: {exc}") from None
+        raise CosimError(f"{structure}: libcosim refused it: {exc}: {_last_error()}") from None
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)
 
     def probe(key: str, node: str) -> _Probe:
         idx = ex.slave_index_from_instance_name(node)
         if idx is None:
-            raise CosimError(f"{folder / OSP_FILE}: no simulator {node!r}")
+            raise CosimError(f"{structure}: no simulator {node!r}")
         refs = {(v.name.decode() if isinstance(v.name, bytes) else v.name): v.reference
                 for v in ex.slave_variables(idx)}
         return _Probe(key, node, idx, refs)
@@ -125,6 +128,6 @@ def run_system(sc: Scenario, folder: Path, *, steps: int | None = None,
     t0 = time.perf_counter()
     for k in range(1, n + 1):
         if not ex.step(1):
-            raise CosimError(f"{folder / OSP_FILE}: libcosim failed the step to t = {k * sc.dt:g} s: {_last_error()}")
+            raise CosimError(f"{structure}: libcosim failed the step to t = {k * sc.dt:g} s: {_last_error()}")
         read(k)
     return acc.result(time.perf_counter() - t0)

@@ -78,8 +78,9 @@ def _children_cpu_s() -> float:
 
 
 def _py(code: str, *args: str, timeout: float = 900) -> str:
-    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=timeout,
-                       check=True)
+    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=timeout)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_fmi: {' '.join(args)}: exit {r.returncode}: {r.stderr.strip()[-2000:]}")
     return r.stdout.strip().splitlines()[-1]
 
 

@@ -439,6 +439,7 @@ class Regression:
     SELF = "replay"
 
     def __init__(self, rec: mcaplog.Recording, services: list[str], tmp: Path, args: argparse.Namespace) -> None:
+        from shipsync.fmi.names import published
         from shipsync.nodes.registry import build_node
         from shipsync.wire import contract as c
 
@@ -449,7 +450,8 @@ class Regression:
         nodes = {s: build_node(s, self.sc) for s in services}
         produced = {o for n in nodes.values() for o in n.outputs}
         self.feed_keys = sorted({i for n in nodes.values() for i in n.inputs} - produced)
-        self.out_keys = sorted(k for k in produced if not k.startswith("pose/"))  # pose/*: state/* again, for viewers
+        # compared: a node's own outputs, not those for viewers and listeners only (pose/*, thrusters/*, refs/*)
+        self.out_keys = sorted(published(tuple(produced)))
         have = {ch.suffix for ch in rec.channels.values()}
         lacking = [k for k in (*self.feed_keys, *self.out_keys) if k not in have]
         if lacking:

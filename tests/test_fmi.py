@@ -262,7 +262,7 @@ Path(sys.argv[3]).write_text(json.dumps({"metrics": metrics, "ssp": ssp, "trace"
 def test_the_system_in_libcosim_reproduces_sim_message_for_message(system: Path, tmp_path: Path) -> None:
     """All eight exported FMUs in one libcosim execution (fixed step at dt) against ``shipsync sim``'s MCAP:
     every message every node published, every variable, matched by key and seq."""
-    from shipsync.fmi.names import flatten
+    from shipsync.fmi.names import flatten, published
     from shipsync.log.mcaplog import read_messages
     from shipsync.nodes.graph import NODES, STEPPED
     from shipsync.wire.contract import decode
@@ -278,7 +278,7 @@ def test_the_system_in_libcosim_reproduces_sim_message_for_message(system: Path,
     assert got["metrics"]["final_error_xy_m"] == native["final_error_xy_m"]
     assert got["metrics"]["min_separation_m"] == native["min_separation_m"]
     assert got["ssp"]["state_digest"] == native["state_digest"]
-    keys = {o for n in STEPPED for o in NODES[n].outputs if not o.startswith("pose/")}
+    keys = {o for n in STEPPED for o in published(NODES[n].outputs)}
     assert set(got["trace"]) == keys
     logged: dict[tuple[str, int], list] = {}
     for m in read_messages(tmp_path / "native" / "run.mcap"):

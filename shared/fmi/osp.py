@@ -18,8 +18,7 @@ from shipsync.config.scenario import Scenario
 from shipsync.engine.metrics import MetricsAccumulator
 from shipsync.errors import UserError
 from shipsync.fmi.export import OSP_FILE, SSD_FILE
-from shipsync.fmi.names import build, gather, variables
-from shipsync.fmi.slave import published
+from shipsync.fmi.names import build, gather, published, variables
 from shipsync.nodes.graph import NODES, STEPPED
 from shipsync.nodes.registry import build_node
 

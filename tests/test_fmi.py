@@ -235,7 +235,9 @@ def test_pythonfmu_findclass_over_releases_the_module_dict_and_one_reference_bac
                     "shipsync.fmi.export (and this reproducer) can go")
     made = [ln for ln in bad.stdout.splitlines() if ln.startswith("instance")]
     assert made == ["instance 0"], bad.stdout  # the first instance works, the second not
-    assert "has no attribute 'Sub'" in bad.stdout or bad.returncode < 0, bad.stdout + bad.stderr
+    # the freed dict shows as "module has no attribute 'Sub'", as another object ("bad argument to internal
+    # function") or as a segfault, depending on what reused its memory
+    assert "[ctor] findClass" in bad.stdout or bad.returncode < 0, bad.stdout + bad.stderr
     good = instances(fmus[1], 20)
     assert good.returncode == 0, good.stdout + good.stderr
     assert [ln for ln in good.stdout.splitlines() if ln.startswith("instance")][-1] == "instance 19"

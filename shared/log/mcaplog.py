@@ -791,7 +791,7 @@ class RunWriter:
         sin, cos = math.sin, math.cos
         tf: list[Any] = []  # /foxglove/tf's message index, once the channel exists
 
-        def put_state(msg: Any) -> None:  # the numbered put, plus the state's transform when one is due
+        def put_state(msg: Any, publish_ns: int) -> None:  # the numbered put, plus the state's transform when due
             ns, seq = round(msg.stamp * 1e9), msg.seq
             if seq == a._next:
                 a.count += 1
@@ -800,7 +800,7 @@ class RunWriter:
             else:
                 audit(seq)
             data = encode(msg)
-            t = now()
+            t = publish_ns
             extend_idx((ns, len(buf)))
             extend(pack(OP_MESSAGE, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, t))
             extend(data)

@@ -106,10 +106,15 @@ CASES: list[Case] = [
     # per link, in process only
     *[c for name, key in LINKS.items() for c in _matrix((key,), False, name)],
     Case("supply position frozen 5 s", ("freeze,key=meas/supply,start_s=20,end_s=25",), suite=False,
-         note="a stuck sensor that still ticks: no check can tell"),
+         note="a stuck sensor that still ticks: the monitor finds the station lost as the fix falls astern"),
     Case("estimate outage 3 s", ("outage,key=est,start_s=20,end_s=23",), suite=False),
     Case("command outage 8 s", ("outage,key=cmd/supply,start_s=20,end_s=28",), suite=False,
          note="the plant holds 1 s, then ramps to zero"),
+    # the station lost while the estimate stays on it: the monitor's raw station error (docs/FAULTS.md)
+    Case("commands stamped 3 s ahead", ("skew,key=cmd/supply,skew_s=3,start_s=10,end_s=40",), suite=False,
+         must_breakaway=True, note="the plant refuses them all; the monitor finds the station lost"),
+    Case("forged main-ship fixes 8 m off, inside the gate", ("forge,key=meas/main,offset_m=8,start_s=10,end_s=40",),
+         suite=False, must_breakaway=True, note="the observer's station moves; the monitor finds it lost"),
 ]
 
 

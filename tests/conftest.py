@@ -165,3 +165,49 @@ def blueprint_view_names() -> Callable[[], set[str]]:
 def sim_recording() -> Callable[..., Path]:
     """``sim_recording(out, duration=30.0, scenario=paper)``: ``shipsync sim`` into ``out``; its run.mcap."""
     return _sim_recording
+
+
+# ------------------------------------------------------------------------------------- fault invariants
+STATION_MARGIN_M = 1.0  # the raw fixes' noise (σ 0.2 m per axis per ship) stays well inside it
+
+
+def _unbacked_synchronized(run: Any, sc: Any, since_s: float = 0.0) -> list[tuple[float, float]]:
+    """The (t, true station error) at which the controller said SYNCHRONIZED although the true station error
+    had been beyond ``safety.station_error_m`` + 1 m for the whole monitor's window before (plus the ticks a
+    verdict takes: the sensor period and three ticks), once the station was kept after ``since_s`` (the true
+    error within the bound − 1 m over a whole window: the monitor does not judge an approach). Empty: every
+    SYNCHRONIZED claim was backed. ``run``: a :class:`~shipsync.engine.sim.FaultedRun` with its series."""
+    import math
+
+    s = run.series
+    assert s is not None, "run_faulted(..., keep_series=True)"
+    bound, window = sc.safety.station_error_m, sc.safety.station_window_s
+    lag = window + 1.0 / sc.sensor_hz + 3.0 * sc.dt
+    modes, i = run.modes, 0
+    acquired, within_since, last_ok = False, None, -math.inf
+    out: list[tuple[float, float]] = []
+    for t, e in zip(s["t"], s["e"], strict=True):
+        while i + 1 < len(modes) and modes[i + 1][0] <= t + 1e-9:
+            i += 1
+        err = math.hypot(e[0], e[1])
+        if t < since_s:
+            continue
+        if err <= bound + STATION_MARGIN_M:
+            last_ok = t
+        if not acquired:
+            if err <= bound - STATION_MARGIN_M:
+                within_since = t if within_since is None else within_since
+                acquired = t - within_since >= window - 1e-9
+            else:
+                within_since = None
+            continue
+        if modes[i][1] == 0 and t - last_ok > lag:
+            out.append((t, err))
+    return out
+
+
+@pytest.fixture(scope="session")
+def unbacked_synchronized() -> Callable[..., list[tuple[float, float]]]:
+    """``unbacked_synchronized(run, sc, since_s=0)``: the times a faulted run claimed SYNCHRONIZED off station
+    (see :func:`_unbacked_synchronized`); the invariant of docs/FAULTS.md is that there are none."""
+    return _unbacked_synchronized

@@ -13,6 +13,7 @@ import pytest
 from shipsync.config.scenario import Scenario, load_scenario
 from shipsync.engine.batch import BatchUnsupported, check_batch, run_batch, unsupported
 from shipsync.engine.sim import run_scenario
+from shipsync.wire.contract import ModeKind
 
 REL = 1e-9
 METRICS = ("max_error_xy_m", "rms_error_xy_m", "min_separation_m", "steps", "duration_s", "breakaway_ordered_at_s")
@@ -52,14 +53,18 @@ def test_unsupported_shipped_scenarios_are_refused(name: str) -> None:
 def scalar(sc: Scenario) -> tuple[dict[str, Any], np.ndarray]:
     rows: list[tuple[float, ...]] = []
 
+    verdicts: set[int] = set()
+
     def hook(d: Any) -> Any:
         def on(_k: int, _t: float) -> None:
             m, s = d.latest["state/main"], d.latest["state/supply"]
             rows.append((*m.eta, *m.nu, *s.eta, *s.nu))
+            verdicts.add(d.latest["safety"].verdict)
         return on
 
     r = run_scenario(sc, None, mcap=False, on_tick=hook)
-    return r.metrics, np.array(rows)
+    # the monitor's verdicts beside the metrics: a lost station (DEGRADED) is a reason to drop a run too
+    return {**r.metrics, "monitor_verdicts": verdicts}, np.array(rows)
 
 
 def rel_states(batch: np.ndarray, ref: np.ndarray) -> float:
@@ -81,8 +86,10 @@ def compare(scs: list[Scenario]) -> float:
     worst = 0.0
     for b, sc in enumerate(scs):
         m, states = scalar(sc)
-        if b in br.dropped:  # dropped exactly when the scalar run's safety monitor orders a breakaway
-            assert not math.isnan(m["breakaway_ordered_at_s"]), br.dropped[b]
+        # dropped exactly when the scalar run's safety monitor orders a breakaway or finds the station lost
+        if b in br.dropped:
+            acted = not math.isnan(m["breakaway_ordered_at_s"]) or ModeKind.DEGRADED in m["monitor_verdicts"]
+            assert acted, br.dropped[b]
             continue
         worst = max(worst, rel_states(br.states[:, b, :], states))
         mb = br.metrics[b]

@@ -1,6 +1,8 @@
 """Random fault combinations on every link, and the safety invariant on each (in one process, lockstep's
 semantics): whatever the network, the clocks or the services do, the ships never close below the safety
-limit, and a breakaway ordered is a breakaway that opens the separation.
+limit, a breakaway ordered is a breakaway that opens the separation, and the controller never claims
+SYNCHRONIZED while the true station error has been beyond ``safety.station_error_m`` (+ 1 m) for the
+monitor's whole window, once the station was kept (after a restart of the monitor: kept again).
 
 Each example draws up to four faults: drops, outages, delays up to several seconds, stamp skews, bursts,
 duplicates with other content (conflicts), forged fixes, freezes and corruption, on any key of the graph,
@@ -58,7 +60,7 @@ def fault(draw: st.DrawFn) -> str:
 @given(faults=st.lists(fault(), min_size=1, max_size=4),
        restart=st.one_of(st.none(), st.tuples(st.sampled_from(STEPPED), st.floats(5.0, 50.0))))
 def test_no_fault_combination_brings_the_ships_below_the_safety_limit(
-        faults: list[str], restart: tuple[str, float] | None) -> None:
+        faults: list[str], restart: tuple[str, float] | None, unbacked_synchronized) -> None:
     sc = load_scenario("faults").with_overrides(duration_s=DURATION_S)
     limit = sc.safety.min_separation_m
     run = run_faulted(sc, [parse_fault(f) for f in faults], keep_series=True,
@@ -74,3 +76,7 @@ def test_no_fault_combination_brings_the_ships_below_the_safety_limit(
         sep = [((es[0] - em[0]) ** 2 + (es[1] - em[1]) ** 2) ** 0.5
                for t, em, es in zip(s["t"], s["eta_m"], s["eta_s"], strict=True) if t >= t_brk]
         assert min(sep) >= limit, f"closer than {limit:g} m after the breakaway with {command}"
+    since = restart[1] if restart is not None and restart[0] == "monitor" else 0.0
+    unbacked = unbacked_synchronized(run, sc, since)
+    assert not unbacked, (f"SYNCHRONIZED {len(unbacked)} ticks off station (first {unbacked[0][0]:.1f} s, "
+                          f"{unbacked[0][1]:.1f} m) with {command}, restart {restart}, modes {run.modes}")

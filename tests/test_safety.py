@@ -222,6 +222,103 @@ def test_envelope_never_closer_than_the_limit_and_breakaway_in_time(name: str, c
     assert run.final_separation_m > math.hypot(xs - xm, ys - ym) + 3.0  # opening from there
 
 
+# the station lost while the estimate says all is well: the command link dropping every command (stamped
+# 3 s ahead: the plant refuses them, holds 1 s, ramps to zero) and forged main-ship fixes inside the 10 m gate
+# (they bias the observer's station). Before the monitor judged the station, both ran SYNCHRONIZED to the end
+# with a true error of 16–17 m (docs/FAULTS.md, "Station keeping").
+STATION_CASES = {
+    "command link stamped 3 s ahead": ["skew,key=cmd/supply,skew_s=3,start_s=10,end_s=40"],
+    "forged main fixes 8 m off, inside the gate": ["forge,key=meas/main,offset_m=8,start_s=10,end_s=40"],
+}
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("case", STATION_CASES)
+def test_a_station_not_kept_is_not_reported_synchronized(case: str, unbacked_synchronized) -> None:
+    """Every SYNCHRONIZED claim backed by the raw fixes: the mode leaves SYNCHRONIZED within the monitor's
+    window once the true station error is beyond the bound, the monitor orders a breakaway when the station
+    stays lost for ``station_breakaway_s``, and the ships never close below the limit."""
+    sc = load_scenario("faults")
+    run = run_faulted(sc, [parse_fault(f) for f in STATION_CASES[case]], keep_series=True)
+    assert run.metrics["max_error_xy_m"] > sc.safety.station_error_m + 5.0  # the fault does take the station
+    assert unbacked_synchronized(run, sc) == []
+    kinds = [m for _, m, _ in run.modes]
+    assert kinds == [ModeKind.SYNCHRONIZED, ModeKind.DEGRADED, ModeKind.BREAKAWAY], run.modes
+    (t_deg, _, why), (t_brk, _, _) = run.modes[1], run.modes[2]
+    assert "station lost" in why
+    assert t_brk - t_deg == pytest.approx(sc.safety.station_breakaway_s, abs=2 * sc.dt + 1e-9)
+    assert run.metrics["breakaway_ordered_at_s"] == pytest.approx(t_brk - sc.dt, abs=1e-9)
+    assert run.metrics["min_separation_m"] >= sc.safety.min_separation_m
+
+
+def station_fixes(k: int, dt: float, along_m: float) -> dict[str, Measurement]:
+    """Both ships at 2 m/s north, the supply ship 50 m abeam (on station) but ``along_m`` astern of it."""
+    t = (k - 1) * dt
+    return {"meas/main": Measurement(t, "sensor-main", k, "main", (2.0 * t, 0.0, 0.0)),
+            "meas/supply": Measurement(t, "sensor-supply", k, "supply", (2.0 * t - along_m, 50.0, 0.0))}
+
+
+def test_the_monitor_judges_the_station_by_the_median_of_its_window(sc: Scenario) -> None:
+    """Not before the station is acquired; a lone bad fix a period decides nothing; lost (DEGRADED) once
+    more than half the window's fixes are beyond the bound, kept again when they are not, and BREAKAWAY
+    after ``station_breakaway_s`` lost on end."""
+    dt, bound, window = sc.dt, sc.safety.station_error_m, sc.safety.station_window_s
+    approach = MonitorNode(sc, sc.seed)
+    for k in range(1, 200):  # 20 m astern from the start: an approach, never judged
+        (_, m), = approach.step(k, station_fixes(k, dt, 20.0))
+        assert m.verdict == ModeKind.SYNCHRONIZED and m.station_lost_s == -1.0
+    node = MonitorNode(sc, sc.seed)
+    verdicts = {}
+    for k in range(1, 700):
+        t = (k - 1) * dt
+        along = (2.0 if k % 3 else 30.0) if t < 20.0 else (bound + 1.0 if t < 30.0 else 1.0 if t < 40.0 else 20.0)
+        (_, m), = node.step(k, station_fixes(k, dt, along))
+        verdicts[k] = m
+    assert all(verdicts[k].verdict == ModeKind.SYNCHRONIZED for k in range(1, 201))  # one in three beyond
+    assert verdicts[200].station_lost_s == 0.0 and verdicts[200].station_error_m == pytest.approx(2.0)
+    # beyond from the fix of 20 s, one in three before: more than half of the window x s later when
+    # (W − x)/3 + x > W/2, i.e. x > W/4
+    lost = next(k for k in verdicts if verdicts[k].verdict == ModeKind.DEGRADED)
+    assert (lost - 1) * dt == pytest.approx(20.0 + window / 4, abs=2 * dt)
+    assert "station lost" in verdicts[lost].reason
+    back = next(k for k in verdicts if k > lost and verdicts[k].verdict == ModeKind.SYNCHRONIZED)
+    assert (back - 1) * dt == pytest.approx(30.0 + window / 2, abs=2 * dt)
+    brk = next(k for k in verdicts if verdicts[k].verdict == ModeKind.BREAKAWAY)
+    lost2 = next(k for k in verdicts if k > back and verdicts[k].verdict == ModeKind.DEGRADED)
+    assert (brk - lost2) * dt == pytest.approx(sc.safety.station_breakaway_s, abs=2 * dt)
+    assert all(verdicts[k].verdict == ModeKind.BREAKAWAY for k in range(brk, 700))  # latched
+
+
+def test_the_controller_takes_the_monitors_doubts_as_its_mode(sc: Scenario) -> None:
+    """DEGRADED while the monitor finds the station lost, back after ``recover_after_s`` once it is kept;
+    DEGRADED too when a monitor that spoke falls silent for ``degraded_after_s``."""
+    node, dt = ControllerNode(sc, sc.seed), sc.dt
+    z = (0.0, 0.0, 0.0)
+
+    def inbox(k: int, verdict: ModeKind | None) -> dict:
+        t = (k - 1) * dt
+        est = Estimate(t, "observer", k, z, (2.0 * t, 50.0, 0.0), z, z, (2.0 * t, 50.0, 0.0), (2.0, 0.0, 0.0),
+                       (2.0 * t, 0.0, 0.0), (2.0, 0.0, 0.0), z, True, 0.1)
+        out: dict = {"est": est}
+        if verdict is not None:
+            out["safety"] = Safety(t, "monitor", k, 50.0, 0.0, -1.0, int(verdict), False,
+                                   "station lost: …" if verdict == ModeKind.DEGRADED else "")
+        return out
+
+    modes = {}
+    for k in range(1, 400):
+        v = (ModeKind.SYNCHRONIZED if k < 100 or 150 <= k < 250 else ModeKind.DEGRADED if k < 150 else None)
+        node.step(k, inbox(k, v))
+        modes[k] = (node.mode, node.reason)
+    assert modes[99][0] == ModeKind.SYNCHRONIZED
+    assert modes[100][0] == ModeKind.DEGRADED and modes[100][1] == "safety monitor: station lost: …"
+    back = next(k for k in range(150, 400) if modes[k][0] == ModeKind.SYNCHRONIZED)
+    assert (back - 150) * dt == pytest.approx(sc.watchdog.recover_after_s, abs=dt + 1e-9)
+    silent = next(k for k in range(250, 400) if modes[k][0] == ModeKind.DEGRADED)
+    assert "no word from the safety monitor" in modes[silent][1]
+    assert (silent - 249) * dt == pytest.approx(sc.watchdog.degraded_after_s, abs=dt + 1e-9)
+
+
 @pytest.mark.timeout(300)
 @pytest.mark.slow
 def test_without_the_monitor_and_the_watchdog_late_fixes_bring_the_ships_together() -> None:
@@ -270,6 +367,27 @@ def test_the_monitor_never_acts_in_a_shipped_fault_free_run(name: str) -> None:
     assert ttl > 2 * sc.safety.time_to_limit_s  # 41 s at the least (paper-noisy)
     bo = r.metrics["breakaway_ordered_at_s"]
     assert bo == sc.breakaway.at_s if sc.breakaway.at_s >= 0 else math.isnan(bo)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "shared" / "scenarios").glob("*.toml")))
+def test_the_station_is_never_found_lost_in_a_shipped_fault_free_run(name: str) -> None:
+    """The station check's defaults never act without faults, in every shipped scenario (the sea's too):
+    never DEGRADED, never lost, so the mode and the trajectory are those of before it."""
+    from shipsync.engine.sim import run_scenario
+
+    lost: list[float] = []
+
+    def hook(d):
+        def on_tick(_k: int, _t: float) -> None:
+            s = d.latest.get("safety")
+            if s is not None and (s.verdict == ModeKind.DEGRADED or s.station_lost_s > 0.0):
+                lost.append(s.stamp)
+        return on_tick
+
+    run_scenario(load_scenario(name), None, mcap=False, on_tick=hook)
+    assert lost == []
 
 
 # --------------------------------------------------------------------------------------------

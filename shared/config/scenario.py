@@ -176,6 +176,12 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any, Any, str]]] = {
                             "the current closing speed)"),
         "closing_window_s": (NUM, 5.0, _pos, "must be > 0 (the closing speed is the slope of a line fitted to "
                              "this long of separations)"),
+        "station_error_m": (NUM, 6.0, _pos, "must be > 0 (the station is lost while most raw station errors "
+                            "of the last station_window_s exceed this, m: SYNCHRONIZED no longer)"),
+        "station_window_s": (NUM, 5.0, _pos, "must be > 0 (the station error is judged over this long of "
+                             "fixes)"),
+        "station_breakaway_s": (NUM, 15.0, _pos, "must be > 0 (breakaway when the station stays lost this "
+                                "long)"),
     },
 }
 # the sea (docs/SEA.md, shared/ship/{waves,wind,interaction,thrusters}.py): every effect is off by default,
@@ -426,6 +432,9 @@ class SafetyConfig:
     breakaway_separation_m: float  # the monitor orders a breakaway below it
     time_to_limit_s: float         # … or when the limit is nearer than this at the closing speed
     closing_window_s: float
+    station_error_m: float         # the station is lost while most raw station errors of the window exceed it
+    station_window_s: float
+    station_breakaway_s: float     # … and a breakaway is ordered when it stays lost this long
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,7 +21,8 @@ Covered (:func:`unsupported` says why not, and a caller falls back to the scalar
   leave the covered set (a watchdog breakaway, a blind breakaway) is refused with
   :class:`BatchUnsupported`. The monitor's separation and closing speed are computed per run: a run in
   which the monitor would see danger (and so order a breakaway) is dropped from the batch
-  (:attr:`BatchResult.dropped`, with the reason), to be run by the scalar engine.
+  (:attr:`BatchResult.dropped`, with the reason), to be run by the scalar engine; so is a run whose
+  station the monitor would find lost (its raw station error, judged per run as the monitor does).
 
 Not covered: per-message bus faults and restarts, user nodes (``[nodes]``), laws ``full-state`` and
 ``tracking``, the sea (``[waves]``, ``[wind]``, ``[interaction]``, ``[thrusters]``, all off by default).
@@ -37,6 +38,7 @@ import hashlib
 import math
 import random
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache
@@ -92,7 +94,7 @@ def batch_key(sc: Scenario) -> tuple[Any, ...]:
     """What every run of one batch must share (the timing of every node, hence of every mode)."""
     return (sc.dt, sc.steps, sc.sensor_every, sc.controller.observer_init, sc.controller.max_meas_age_s,
             sc.watchdog, sc.safety.closing_window_s, sc.safety.monitor, sc.breakaway.at_s, sc.tick_hz,
-            sc.health_hz, sc.sensor_hz)
+            sc.health_hz, sc.sensor_hz, sc.safety.station_window_s)
 
 
 def check_batch(scs: Sequence[Scenario]) -> None:
@@ -622,6 +624,7 @@ def run_batch(scs: Sequence[Scenario], *, keep_states: bool = False, digest: boo
     # the run-independent mode logic: the built-in nodes themselves, on the batch's stamps
     ctl = ControllerNode(sc0, sc0.seed)
     mon = MonitorNode(sc0, sc0.seed)
+    mon.watch_station = False  # the stand-ins are far from station: the station is judged per run below
     far_m = SimpleNamespace(stamp=0.0, eta=(0.0, 0.0, 0.0), origin_ns=0)
     far_s = SimpleNamespace(stamp=0.0, eta=(1e12, 0.0, 0.0), origin_ns=0)
     safety_msg: Any = None
@@ -639,6 +642,12 @@ def run_batch(scs: Sequence[Scenario], *, keep_states: bool = False, digest: boo
     sep = np.full(B, -1.0)
     alive = np.ones(B, dtype=bool)
     dropped: dict[int, str] = {}
+    # the monitor's station judgement per run (MonitorNode._station_sample): beyond-the-bound flags in a window
+    st_bound = _col([sc.safety.station_error_m for sc in sfl])
+    st_window = sc0.safety.station_window_s
+    st_q: deque[tuple[float, Any]] = deque()
+    st_beyond = np.zeros(B, dtype=np.int64)
+    st_acquired = np.zeros(B, dtype=bool)
     # metrics
     max_xy = np.zeros(B)
     sq = np.zeros(B)
@@ -877,6 +886,22 @@ def run_batch(scs: Sequence[Scenario], *, keep_states: bool = False, digest: boo
                         dropped[int(bi)] = (f"t = {t:g} s: the safety monitor sees danger (separation "
                                            f"{float(np.asarray(sep)[bi]):.2f} m): it would order a breakaway")
                     alive &= ~danger
+                if sc0.safety.monitor:
+                    exy = np.hypot(meas_e[0], meas_e[1])
+                    flags = exy > st_bound
+                    st_q.append((meas_stamp, flags))
+                    st_beyond += flags
+                    while st_q[0][0] < meas_stamp - st_window - 1e-9:
+                        st_beyond -= st_q.popleft()[1]
+                    if len(st_q) >= 3 and meas_stamp - st_q[0][0] >= 0.5 * st_window - 1e-9:
+                        lost = 2 * st_beyond > len(st_q)
+                        gone = lost & st_acquired & alive
+                        for bi in np.flatnonzero(gone):
+                            dropped[int(bi)] = (f"t = {t:g} s: the safety monitor finds the station lost (raw "
+                                               f"station error {float(np.asarray(exy)[bi]):.2f} m): the mode "
+                                               "would change")
+                        alive &= ~gone
+                        st_acquired |= ~lost
         else:
             est_new, est_meta_new = est, est_meta
             safety_msg = mon.step(k, {})[0][1]

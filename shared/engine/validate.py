@@ -262,7 +262,9 @@ class InputValidator:
             return f"unknown verdict {m.verdict}"
         if not -1.0 <= m.separation_m <= L.position_m or abs(m.closing_speed_m_s) > L.speed_m_s:
             return "separation or closing speed out of range"
-        for name in ("time_to_limit_s", "fix_age_s", "fixes_at_s"):
+        if not -1.0 <= m.station_error_m <= L.position_m:
+            return "station_error_m out of range"
+        for name in ("time_to_limit_s", "fix_age_s", "fixes_at_s", "station_lost_s"):
             if not -1.0 <= getattr(m, name) <= L.age_s:
                 return f"{name} out of range"
         for name in ("eta_main", "eta_supply"):

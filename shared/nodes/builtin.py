@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
@@ -315,6 +316,16 @@ class MonitorNode:
       observer's own test) has arrived for ``watchdog.breakaway_after_s``: whatever the controller steers
       by is a prediction by then.
 
+    It also judges whether the station is kept, from the same raw fixes (:meth:`_station_sample`,
+    :meth:`_station_verdict`): the raw station error ``|station(η_m) − η_s|`` of every new fix pair, over
+    the last ``station_window_s``. The station is *lost* while more than half of those errors exceed
+    ``station_error_m`` (their median does: a lone forged or noisy fix cannot decide it either way), judged
+    once the window spans half its length; it is *acquired* at the first window that is not lost (an
+    approach is not judged before). While it is lost the verdict is DEGRADED, which the controller takes
+    as its mode: a SYNCHRONIZED claim is backed by raw measurements, not by the estimate the controller
+    steers by (a command link that drops every command, or fixes that bias the observer, leave the
+    estimate on station and the ship off it). Lost for ``station_breakaway_s`` on end: BREAKAWAY.
+
     It publishes every tick (``Safety``), so that the controller obeys it within a tick. ``[safety]
     monitor = false`` keeps it watching and publishing, without ever ordering anything."""
 
@@ -341,6 +352,16 @@ class MonitorNode:
         self.verdict = ModeKind.SYNCHRONIZED
         self.reason = ""
         self.status = ""
+        # station keeping on the raw fixes (_station_sample, _station_verdict)
+        self.offset = sc.station_offset
+        self.station_bound, self.station_window = s.station_error_m, s.station_window_s
+        self.station_breakaway = s.station_breakaway_s
+        self.watch_station = True  # False: not judged here (the batch engine judges it per run)
+        self._station: deque[tuple[float, bool]] = deque()  # (fix time, error beyond the bound) in the window
+        self._beyond = 0          # how many of them are beyond
+        self.station_error = -1.0  # of the newest fix pair (−1: none yet)
+        self.acquired = False
+        self.lost_since: float | None = None  # fix time the station was found lost at (None: kept)
 
     def _closing_speed(self) -> float:
         """−d(separation)/dt over the window; 0 until it spans half the window."""
@@ -382,6 +403,7 @@ class MonitorNode:
                     while xs[0][0] < ts - self.window - 1e-9:
                         del xs[0]
                     self.closing = self._closing_speed()
+                    self._station_sample(ts, mm, ms)
         ttl = -1.0
         if self.separation >= 0.0:
             gap = self.separation - self.limit
@@ -403,12 +425,57 @@ class MonitorNode:
             if why:
                 self.verdict, self.reason, self.ordered_at = ModeKind.BREAKAWAY, why, t
                 self.status = f"BREAKAWAY ordered at {t:.1f} s: {why}"
+        if self.enabled and self.watch_station and self.verdict != ModeKind.BREAKAWAY:
+            self._station_verdict(t)
         self.seq += 1
         return [("safety", Safety(
             t, self.service, self.seq, self.separation, self.closing, ttl, int(self.verdict), danger,
             self.reason, mm.eta if mm is not None else ZERO, ms.eta if ms is not None else ZERO, fix_age,
             min(mm.stamp, ms.stamp) if mm is not None and ms is not None else -1.0,
+            self.station_error, self.station_lost_s(t),
         ))]
+
+    def _station_sample(self, ts: float, mm: Measurement, ms: Measurement) -> None:
+        """A new fix pair's raw station error into the window, and the station's state: lost while more
+        than half of the window's errors are beyond the bound, judged once it spans half the window."""
+        e = self.offset.error(mm.stamp, ms.eta, mm.eta)
+        self.station_error = err = math.hypot(e[0], e[1])
+        q, beyond = self._station, err > self.station_bound
+        q.append((ts, beyond))
+        self._beyond += beyond
+        while q[0][0] < ts - self.station_window - 1e-9:
+            self._beyond -= q.popleft()[1]
+        if len(q) < 3 or ts - q[0][0] < 0.5 * self.station_window - 1e-9:
+            return  # too little to judge: the state stands
+        lost = 2 * self._beyond > len(q)
+        if not self.acquired:
+            self.acquired = not lost
+        elif lost and self.lost_since is None:
+            self.lost_since = ts
+        elif not lost:
+            self.lost_since = None
+
+    def station_lost_s(self, t: float) -> float:
+        """How long the station has been lost at ``t`` (0: kept; −1: not acquired yet)."""
+        if not self.acquired:
+            return -1.0
+        return 0.0 if self.lost_since is None else max(0.0, t - self.lost_since)
+
+    def _station_verdict(self, t: float) -> None:
+        """DEGRADED while the station is lost, SYNCHRONIZED again once it is kept; BREAKAWAY (latched) when
+        it has been lost for ``station_breakaway_s``."""
+        lost_s = self.station_lost_s(t)
+        if lost_s <= 0.0 and self.lost_since is None:
+            if self.verdict == ModeKind.DEGRADED:
+                self.verdict, self.reason, self.status = ModeKind.SYNCHRONIZED, "", ""
+            return
+        why = (f"station lost: raw station error beyond {self.station_bound:g} m over most of "
+               f"{self.station_window:g} s for {lost_s:.1f} s (newest {self.station_error:.1f} m)")
+        if lost_s >= self.station_breakaway - 1e-9:
+            self.verdict, self.reason, self.ordered_at = ModeKind.BREAKAWAY, why, t
+            self.status = f"BREAKAWAY ordered at {t:.1f} s: {why}"
+        else:
+            self.verdict, self.reason, self.status = ModeKind.DEGRADED, why, f"DEGRADED: {why}"
 
 
 class ControllerNode:
@@ -476,6 +543,7 @@ class ControllerNode:
         self._rate = 0.0
         self.steer_age = w.reject_older_than_s  # the blind breakaway steers by fixes no older than this
         self.side = 1.0 if self.offset.r[1] >= 0.0 else -1.0  # the station's side, until a fix says better
+        self.safety_at: float | None = None  # stamp of the newest safety verdict (None: none yet)
 
     def _info_age(self, t: float, inbox: Mapping[str, Any]) -> float | None:
         """Age of the newest measurement behind what the law would use now (None: nothing yet). For law (6),
@@ -522,11 +590,26 @@ class ControllerNode:
                    f"newest measurement {age:.1f} s old (> {self.degraded_after:g} s)")
             self.fresh_since = t if restarted else None
             self._set(ModeKind.DEGRADED, why)
+        elif (why := self._monitor_doubts(t, safety)):
+            self.fresh_since = None
+            self._set(ModeKind.DEGRADED, why)
         elif self.mode == _DEGRADED:
             if self.fresh_since is None:
                 self.fresh_since = t
             if t - self.fresh_since >= self.recover_after - 1e-9:
                 self._set(ModeKind.SYNCHRONIZED, "inputs fresh again")
+
+    def _monitor_doubts(self, t: float, safety: Safety | None) -> str:
+        """Why SYNCHRONIZED cannot be claimed on the safety monitor's word ("" when it can): it finds the
+        station lost (its raw station error), or, having spoken, it has been silent for ``degraded_after_s``
+        (a claim it cannot back)."""
+        if safety is not None and (self.safety_at is None or safety.stamp > self.safety_at):
+            self.safety_at = safety.stamp
+        if self.safety_at is not None and t - self.safety_at > self.degraded_after:
+            return f"no word from the safety monitor for {t - self.safety_at:.1f} s"
+        if safety is not None and safety.verdict == _DEGRADED:
+            return f"safety monitor: {safety.reason}"
+        return ""
 
     def _set(self, mode: ModeKind, reason: str) -> None:
         if mode != self.mode:

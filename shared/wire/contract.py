@@ -159,7 +159,8 @@ class Mode:
 class Safety:
     """The safety monitor's verdict, from the raw measurements of both ships (never the estimates).
 
-    ``verdict`` is a :class:`ModeKind`: SYNCHRONIZED (all clear) or BREAKAWAY (ordered, latched).
+    ``verdict`` is a :class:`ModeKind`: SYNCHRONIZED (all clear), DEGRADED (the station is lost: the raw
+    station error is beyond its bound) or BREAKAWAY (ordered, latched).
     ``danger`` says whether the separation or time-to-limit rule holds at this fix, ``reason`` why the
     breakaway was ordered. ``time_to_limit_s`` is −1 while the ships are not closing."""
     stamp: float
@@ -175,6 +176,8 @@ class Safety:
     eta_supply: Vec3 = ZERO3
     fix_age_s: float = 0.0       # time since the last pair of fixes that could correct an estimate
     fixes_at_s: float = -1.0     # stamp of the older of the two newest fixes (−1: none yet)
+    station_error_m: float = -1.0  # |station(η_m) − η_s| of the newest fixes, horizontal (−1: none yet)
+    station_lost_s: float = -1.0   # how long the station has been lost (0: kept; −1: not acquired yet)
     KIND: ClassVar[str] = "Safety"
 
 
@@ -301,7 +304,7 @@ FIELD_NUMBERS: dict[str, dict[str, int]] = {
     "FaultEvent": {"stamp": 1, "source": 2, "seq": 3, "key": 4, "kind": 5, "detail": 6},
     "Safety": {"stamp": 1, "source": 2, "seq": 3, "separation_m": 4, "closing_speed_m_s": 5, "time_to_limit_s": 6,
                "verdict": 7, "danger": 8, "reason": 9, "eta_main": 10, "eta_supply": 11, "fix_age_s": 12,
-               "fixes_at_s": 13},
+               "fixes_at_s": 13, "station_error_m": 14, "station_lost_s": 15},
 }
 # numbers of removed fields, per message (written as `reserved` in shipsync.proto): never to be used again
 RESERVED: dict[str, tuple[int, ...]] = {}

@@ -64,6 +64,7 @@ from shipsync.runtime.bus import (
     DEFAULT_RUN_ID,
     AliveWatcher,
     BusOptions,
+    BystanderClock,
     Reader,
     Writer,
     add_bus_arguments,
@@ -513,8 +514,11 @@ def run(args: argparse.Namespace) -> int:
         events: queue.SimpleQueue[Any] = queue.SimpleQueue()
         from shipsync.engine.validate import validator_for  # what is not a real state or estimate is not measured
 
-        reader = Reader(session, run_id, ("state/main", "state/supply", "est", "mode", "safety"), events=events,
-                        validator=validator_for(sc))
+        # queued with their arrival time: the reader judges stamps by its own clock (BystanderClock)
+        reader = Reader(session, run_id, ("state/main", "state/supply", "est", "mode", "safety", TICK),
+                        validator=validator_for(sc),
+                        handler=lambda suffix, sample: events.put((suffix, sample, time.time_ns())))
+        own = BystanderClock(sc.dt, lockstep=args.clock == "lockstep", speed=args.speed or 1.0)
         alive = AliveWatcher(session, run_id)
         from shipsync.runtime.resume import StateCache
 
@@ -556,12 +560,10 @@ def run(args: argparse.Namespace) -> int:
             while True:
                 # a launcher that lags behind the states (on a busy machine the queue never runs dry)
                 # must still see a signal and a death in time
-                for suffix, sample in drain(events, CHECK_S):
-                    # a bystander that lags the run by design (it drains a queue): no clock of its own to
-                    # judge stamps by, so its validator judges them by the put tick of the bus header
-                    r = reader.decode(suffix, sample, None)
+                for suffix, sample, arrival_ns in drain(events, CHECK_S):
+                    r = _read(reader, own, suffix, sample, arrival_ns)
                     msg = r.msg
-                    if msg is None:
+                    if msg is None or suffix == TICK:
                         continue
                     if suffix == "est":
                         if last_est is None or msg.stamp >= last_est.stamp:
@@ -591,11 +593,11 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.1)  # the last states in flight
             while True:
                 try:
-                    suffix, sample = events.get_nowait()
+                    suffix, sample, arrival_ns = events.get_nowait()
                 except queue.Empty:
                     break
-                r = reader.decode(suffix, sample, None)
-                if r.msg is not None:
+                r = _read(reader, own, suffix, sample, arrival_ns)
+                if r.msg is not None and suffix != TICK:
                     if suffix == "est":
                         last_est = r.msg
                     elif suffix in ("mode", "safety"):
@@ -745,6 +747,18 @@ def _announce(session: Any, run_id: str, dt: float, stop: StopFlag) -> None:
         start_realtime(writer, ClockOptions(last_tick=0, dt=dt), stop)
     finally:
         writer.close()
+
+
+def _read(reader: Reader, own: BystanderClock, suffix: str, sample: Any, arrival_ns: int) -> Any:
+    """Decode a queued sample and validate it by the launcher's own clock (a tick, by its header: it is the
+    clock; once accepted it moves lockstep's clock on)."""
+    r = reader.decode(suffix, sample, validate=False)
+    if suffix == TICK:
+        r = reader.screen(r, None)
+        if r.msg is not None:
+            own.saw_tick(r.msg)
+        return r
+    return reader.screen(r, own.now_s(r, arrival_ns))
 
 
 def drain(events: queue.SimpleQueue[Any], budget_s: float) -> Iterator[Any]:

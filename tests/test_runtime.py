@@ -362,3 +362,60 @@ def test_tick_0_settles_from_when_the_tokens_appeared_not_from_its_own_arrival()
     assert loop._missing(tick0) == []  # ... which is over once settle_s has passed since
     loop.alive.alive.discard("clock")
     assert loop._missing(tick0) == ["alive/clock"]  # one still missing is named
+
+
+@pytest.mark.slow
+def test_the_launchers_reader_judges_stamps_by_its_own_clock(free_port: Callable[[], int]) -> None:
+    """A state whose stamp and header tick agree with each other but lie 3 s ahead (a publisher with a
+    wrong clock) is refused by the launcher's reader, which judges by the ticks it read (lockstep) or by
+    when the sample arrived (real time); judged by the header, as before, it was accepted."""
+    import queue as queue_mod
+
+    from shipsync.config.scenario import load_scenario
+    from shipsync.engine.validate import validator_for
+    from shipsync.runtime.bus import BystanderClock
+    from shipsync.services.up import _read
+    from shipsync.wire.contract import TICK, ShipState, Tick
+
+    sc = load_scenario("faults")
+    dt, z = sc.dt, (0.0, 0.0, 0.0)
+    port = free_port()
+    run = f"own{port}"
+    with open_session(BusOptions(run_id=run, listen=(f"tcp/127.0.0.1:{port}",))) as hub, \
+            open_session(BusOptions(run_id=run, connect=(f"tcp/127.0.0.1:{port}",))) as mine:
+        for lockstep in (True, False):
+            # the launcher's reader, and one as it was (judging by the header), each with its own validator
+            queues: list[queue_mod.SimpleQueue[Any]] = [queue_mod.SimpleQueue(), queue_mod.SimpleQueue()]
+            readers = [Reader(mine, run, ("state/main", TICK), validator=validator_for(sc),
+                              handler=lambda s, smp, ev=q: ev.put((s, smp, time.time_ns()))) for q in queues]
+            w = Writer(hub, run)
+            deadline = time.monotonic() + 10
+            while not w.publisher("state/main").matching_status and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.2)
+            w.epoch_ns = time.time_ns() - round(10 * dt * 1e9)  # the run began 10 ticks ago
+            own = BystanderClock(dt, lockstep=lockstep)
+
+            def state(k: int, seq: int) -> ShipState:
+                return ShipState(k * dt, "plant-main", seq, "main", (2.0 * k * dt, 0.0, 0.0), z, z, z)
+
+            w.control(TICK, Tick(10 * dt, "clock", 1, 10), 10)
+            w.publish("state/main", state(10, 1), 10 * dt, 10)                  # genuine, tick 10
+            w.publish("state/main", state(40, 2), 40 * dt, 40)                  # 3 s ahead, header too
+            got: list[list[tuple[str, bool]]] = [[], []]
+            deadline = time.monotonic() + 5
+            while min(len(g) for g in got) < 3 and time.monotonic() < deadline:
+                for i, (q, rd) in enumerate(zip(queues, readers, strict=True)):
+                    try:
+                        suffix, sample, arrival = q.get(timeout=0.1)
+                    except queue_mod.Empty:
+                        continue
+                    r = (_read(rd, own, suffix, sample, arrival) if i == 0 else
+                         rd.decode(suffix, sample, None))
+                    got[i].append((suffix, r.msg is not None))
+            for rd in readers:
+                rd.close()
+            w.close()
+            assert got[1] == [(TICK, True), ("state/main", True), ("state/main", True)], (lockstep, got)
+            assert got[0] == [(TICK, True), ("state/main", True), ("state/main", False)], (lockstep, got)
+            assert "future" in readers[0].last_reject

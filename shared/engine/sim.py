@@ -164,7 +164,8 @@ class WireDelivery:
         pending: dict[int, list[tuple[str, Any, int]]] = {}
         for suffix, payload, _seq in self._tick:
             if self.state_view is not None and suffix in self.resumes:
-                st, _why = self.state_view.check_payload(suffix, payload, k)
+                # by the launcher's own clock: the tick it read last, k (the clock put it before these states)
+                st, _why = self.state_view.check_payload(suffix, payload, k, t)
                 if st is not None and (suffix not in self.seen_states or st.stamp > self.seen_states[suffix].stamp):
                     self.seen_states[suffix] = st
             for i in self.receivers.get(suffix, ()):

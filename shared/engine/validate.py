@@ -43,8 +43,9 @@ reject. The sender's clock is never trusted: a stamp is judged against ``now_s``
   in :attr:`reanchored`, in :meth:`summary`).
   Commands are checked against the receiving ship's own thrust limits.
 
-Without ``now_s`` (a receiver with no clock of its own: the lockstep tick itself, the launcher's
-bystander reader) a stamp is judged against the put tick of the header, with no period's allowance.
+Without ``now_s`` (a receiver with no clock of its own: the lockstep tick itself) a stamp is judged
+against the put tick of the header, with no period's allowance. The launcher's reader, which steps no
+ticks, has a clock of its own (:class:`shipsync.runtime.bus.BystanderClock`).
 In lockstep a service validates a message when it steps on it, with ``now_s`` the tick before that step
 (the tick it was put at), exactly as :func:`shipsync.engine.faults.run_faulted` does, so a lockstep run
 rejects exactly the same messages every time. :meth:`InputValidator.check_payload` runs the whole receive

@@ -530,6 +530,35 @@ class Reader:
         self._subs.clear()
 
 
+class BystanderClock:
+    """The own clock of a reader that steps no ticks (the launcher's), by which its validator judges stamps
+    as the services judge theirs (docs/FAULTS.md): in lockstep the newest tick it has read on
+    ``clock/tick``; in real time the sim time at which a sample *arrived* (wall clock since the run's epoch,
+    times ``speed``: a reader that drains a queue lags by design, and its lag is not the sender's fault),
+    the epoch taken from the first header that carries one. The sender's stamp and the header's put tick
+    are never its clock. None until it has either (then there is nothing of its own to judge by)."""
+
+    def __init__(self, dt: float, *, lockstep: bool, speed: float = 1.0) -> None:
+        self.dt, self.lockstep, self.speed = dt, lockstep, speed
+        self.k: int | None = None   # lockstep: the newest tick read
+        self.epoch_ns = 0           # real time: the run's epoch
+
+    def saw_tick(self, msg: Any) -> None:
+        """A validated ``Tick``: lockstep's clock moves on to it (never back)."""
+        if self.k is None or msg.k > self.k:
+            self.k = msg.k
+
+    def now_s(self, r: Received, arrival_ns: int) -> float | None:
+        """The clock for the sample ``r`` that arrived at ``arrival_ns`` (wall clock)."""
+        if self.lockstep:
+            return None if self.k is None else self.k * self.dt
+        if not self.epoch_ns and r.epoch_ns:
+            self.epoch_ns = r.epoch_ns
+        if not self.epoch_ns:
+            return None
+        return max(0.0, (arrival_ns - self.epoch_ns) * 1e-9 * self.speed)
+
+
 # --------------------------------------------------------------------------------------------
 # liveliness
 # --------------------------------------------------------------------------------------------

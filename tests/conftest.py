@@ -171,12 +171,14 @@ def sim_recording() -> Callable[..., Path]:
 STATION_MARGIN_M = 1.0  # the raw fixes' noise (σ 0.2 m per axis per ship) stays well inside it
 
 
-def _unbacked_synchronized(run: Any, sc: Any, since_s: float = 0.0) -> list[tuple[float, float]]:
+def _unbacked_synchronized(run: Any, sc: Any, since_s: float = 0.0, from_s: float = 0.0
+                           ) -> list[tuple[float, float]]:
     """The (t, true station error) at which the controller said SYNCHRONIZED although the true station error
     had been beyond ``safety.station_error_m`` + 1 m for the whole monitor's window before (plus the ticks a
     verdict takes: the sensor period and three ticks), once the station was kept after ``since_s`` (the true
-    error within the bound − 1 m over a whole window: the monitor does not judge an approach). Empty: every
-    SYNCHRONIZED claim was backed. ``run``: a :class:`~shipsync.engine.sim.FaultedRun` with its series."""
+    error within the bound − 1 m over a whole window: the monitor does not judge an approach), counted from
+    ``from_s``. Empty: every SYNCHRONIZED claim was backed. ``run``: a
+    :class:`~shipsync.engine.sim.FaultedRun` with its series."""
     import math
 
     s = run.series
@@ -201,7 +203,7 @@ def _unbacked_synchronized(run: Any, sc: Any, since_s: float = 0.0) -> list[tupl
             else:
                 within_since = None
             continue
-        if modes[i][1] == 0 and t - last_ok > lag:
+        if modes[i][1] == 0 and t - last_ok > lag and t >= from_s:
             out.append((t, err))
     return out
 

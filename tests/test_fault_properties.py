@@ -2,7 +2,8 @@
 semantics): whatever the network, the clocks or the services do, the ships never close below the safety
 limit, a breakaway ordered is a breakaway that opens the separation, and the controller never claims
 SYNCHRONIZED while the true station error has been beyond ``safety.station_error_m`` (+ 1 m) for the
-monitor's whole window, once the station was kept (after a restart of the monitor: kept again).
+monitor's whole window, once the station was kept (after a restart of the monitor: kept again; after a
+frozen position sensor, from its end).
 
 Each example draws up to four faults: drops, outages, delays up to several seconds, stamp skews, bursts,
 duplicates with other content (conflicts), forged fixes, freezes and corruption, on any key of the graph,
@@ -63,7 +64,8 @@ def test_no_fault_combination_brings_the_ships_below_the_safety_limit(
         faults: list[str], restart: tuple[str, float] | None, unbacked_synchronized) -> None:
     sc = load_scenario("faults").with_overrides(duration_s=DURATION_S)
     limit = sc.safety.min_separation_m
-    run = run_faulted(sc, [parse_fault(f) for f in faults], keep_series=True,
+    parsed = [parse_fault(f) for f in faults]
+    run = run_faulted(sc, parsed, keep_series=True,
                       restarts=None if restart is None else {restart[0]: restart[1]})
     command = " ".join(f"--fault {f}" for f in faults)
     assert run.metrics["min_separation_m"] >= limit, (
@@ -76,7 +78,11 @@ def test_no_fault_combination_brings_the_ships_below_the_safety_limit(
         sep = [((es[0] - em[0]) ** 2 + (es[1] - em[1]) ** 2) ** 0.5
                for t, em, es in zip(s["t"], s["eta_m"], s["eta_s"], strict=True) if t >= t_brk]
         assert min(sep) >= limit, f"closer than {limit:g} m after the breakaway with {command}"
+    # the invariant is judged from the monitor's (re)start, and from the end of a frozen position sensor: a
+    # fix that still ticks but does not move lies to the monitor as to the observer (a redundant
+    # reference is what tells); the monitor sees it within its window once it ends
     since = restart[1] if restart is not None and restart[0] == "monitor" else 0.0
-    unbacked = unbacked_synchronized(run, sc, since)
+    judged_from = max((f.end_s for f in parsed if f.kind == "freeze" and f.key.startswith("meas/")), default=0.0)
+    unbacked = unbacked_synchronized(run, sc, since, judged_from)
     assert not unbacked, (f"SYNCHRONIZED {len(unbacked)} ticks off station (first {unbacked[0][0]:.1f} s, "
                           f"{unbacked[0][1]:.1f} m) with {command}, restart {restart}, modes {run.modes}")

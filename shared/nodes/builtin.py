@@ -403,7 +403,7 @@ class MonitorNode:
                     while xs[0][0] < ts - self.window - 1e-9:
                         del xs[0]
                     self.closing = self._closing_speed()
-                    self._station_sample(ts, mm, ms)
+                    self._station_sample(ts, mm, ms, t)
         ttl = -1.0
         if self.separation >= 0.0:
             gap = self.separation - self.limit
@@ -435,12 +435,14 @@ class MonitorNode:
             self.station_error, self.station_lost_s(t),
         ))]
 
-    def _station_sample(self, ts: float, mm: Measurement, ms: Measurement) -> None:
+    def _station_sample(self, ts: float, mm: Measurement, ms: Measurement, t: float) -> None:
         """A new fix pair's raw station error into the window, and the station's state: lost while more
-        than half of the window's errors are beyond the bound, judged once it spans half the window."""
+        than half of the window's errors are beyond the bound, judged once it spans half the window. A pair
+        with a fix too old to correct an estimate (``max_meas_age_s``: one ship's fixes stopped, or are
+        refused) backs nothing: it counts as beyond."""
         e = self.offset.error(mm.stamp, ms.eta, mm.eta)
         self.station_error = err = math.hypot(e[0], e[1])
-        q, beyond = self._station, err > self.station_bound
+        q, beyond = self._station, err > self.station_bound or t - min(mm.stamp, ms.stamp) > self.max_age
         q.append((ts, beyond))
         self._beyond += beyond
         while q[0][0] < ts - self.station_window - 1e-9:

@@ -444,3 +444,65 @@ def test_new_fault_kinds_in_lockstep_processes_equal_the_one_process_run(tmp_pat
     ref = measure(case)
     assert real["state_digest"] == ref.digest
     assert ref.faults.get("forge") and ref.faults.get("conflict") and ref.faults.get("skew")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_conflict_in_real_time_is_flagged_and_the_observer_keeps_predicting(tmp_path: Path) -> None:
+    """Over real Zenoh in real time: for 4 s every supply fix is followed by a different message with the
+    same (stamp, seq) from the same publisher, 50 m off. Both are flagged (every copy refused by both
+    receivers of meas/supply, most as conflicts), the observer keeps predicting from what it had rather than
+    take either (its estimate never pulled towards the copy), and every conflict is recorded in the MCAP."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "shipsync", "up", "faults", "--duration", "14", "--speed", "2",
+           "--viewer", "none", "--allow-overruns", "--out", str(out),
+           "--fault", "conflict,key=meas/supply,p=1,offset_m=50,start_s=5,end_s=9"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            process_group=0)
+    try:
+        text, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, text[-3000:]
+    events, est, states = [], [], {}
+    with (out / "run.mcap").open("rb") as f:
+        for _s, channel, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            suffix = channel.topic.split("/", 2)[2]
+            if suffix == "faults/sensor-supply":
+                events.append(msg)
+            elif suffix == "est":
+                est.append(msg)
+            elif suffix == "state/supply":
+                states[round(msg.stamp * 10)] = msg
+    conflicts = [e for e in events if e.kind == "conflict"]
+    assert 30 <= len(conflicts) <= 41, len(conflicts)  # 10 Hz fixes over 4 s (real time may miss a tick)
+    import re
+
+    for service in ("observer", "monitor"):
+        stats = json.loads((out / "stats" / f"{service}.json").read_text())
+        # every copy refused: as a conflict, or, once the key is distrusted or the reference stands, as a
+        # jump or as younger than its publisher's fixes were ("future"); never taken (below)
+        assert stats["rejected"] >= len(conflicts), (service, stats)
+        log = (out / "logs" / f"{service}.log").read_text()
+        flagged = int(re.search(r"conflict (\d+)", log).group(1))  # type: ignore[union-attr]
+        assert flagged >= len(conflicts) // 2, log[-500:]
+    # neither message wins: the estimate never takes the copy (50 m off), it keeps on the genuine fixes it
+    # stepped on before the copy came and predicts from there; within metres of the truth all along
+    inside = [e for e in est if 5.5 <= e.stamp <= 9.0]
+    assert len(inside) >= 30
+    worst = max(math.hypot(e.eta_s_hat.x - states[round(e.stamp * 10)].eta.x,
+                           e.eta_s_hat.y - states[round(e.stamp * 10)].eta.y)
+                for e in est if round(e.stamp * 10) in states)
+    assert worst < 5.0, worst
+    assert all(e.corrected for e in est if e.stamp >= 12.0)  # correcting again after the window

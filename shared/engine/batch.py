@@ -888,7 +888,7 @@ def run_batch(scs: Sequence[Scenario], *, keep_states: bool = False, digest: boo
                     alive &= ~danger
                 if sc0.safety.monitor:
                     exy = np.hypot(meas_e[0], meas_e[1])
-                    flags = exy > st_bound
+                    flags = (exy > st_bound) | (t - meas_stamp > max_age)  # a stale pair backs nothing
                     st_q.append((meas_stamp, flags))
                     st_beyond += flags
                     while st_q[0][0] < meas_stamp - st_window - 1e-9:

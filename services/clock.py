@@ -23,7 +23,15 @@ from shipsync.errors import UserError
 from shipsync.nodes.graph import SERVICES, STEPPED
 from shipsync.runtime.bus import add_bus_arguments, bus_options, one_receive_thread
 from shipsync.runtime.lockstep import Clock, ClockOptions, default_log
-from shipsync.runtime.service import CLOCKS, LockstepError, StopFlag, exit_with_parent, percentile, service_parser
+from shipsync.runtime.service import (
+    CLOCKS,
+    LockstepError,
+    Samples,
+    StopFlag,
+    exit_with_parent,
+    percentile,
+    service_parser,
+)
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -77,11 +85,11 @@ def main(args: argparse.Namespace) -> int:
         return 1
 
 
-def _write_stats(path: str, periods_ms: list[float], wall_s: float) -> None:
-    p = sorted(periods_ms)
-    stats = {"service": "clock", "ticks": len(p), "wall_s": wall_s,
+def _write_stats(path: str, periods_ms: Samples, wall_s: float) -> None:
+    p, n = periods_ms.sorted(), len(periods_ms)
+    stats = {"service": "clock", "ticks": n, "wall_s": wall_s,
              "tick_p50_ms": percentile(p, 50), "tick_p99_ms": percentile(p, 99),
-             "tick_max_ms": p[-1] if p else 0.0, "tick_mean_ms": sum(p) / len(p) if p else 0.0}
+             "tick_max_ms": periods_ms.max, "tick_mean_ms": periods_ms.total / n if n else 0.0}
     with open(path, "w", encoding="utf-8") as f:
         json.dump(stats, f, indent=1)
 

@@ -439,21 +439,54 @@ class RunFailedError(Exception):
     """A service died or never came alive; the message names it."""
 
 
-def _metrics(sc: Any, states: dict[str, dict[int, ShipState]], est: Estimate | None, wall_s: float,
-             breakaways: list[Any]) -> tuple[dict[str, Any], int]:
-    from shipsync.engine.metrics import MetricsAccumulator
+class StateStream:
+    """The run's metrics from the states as they come, in bounded memory (a day-long run holds no state per
+    tick): a tick goes into the accumulator, in tick order (the digest hashes in order), once both ships'
+    states of it are in; it is given up as lost once it is ``horizon`` ticks behind the newest state, older
+    than any state the reader still accepts (``reject_older_than_s`` by its own clock, which is at most a
+    tick behind the newest state). Pending are at most that many ticks."""
 
-    acc = MetricsAccumulator(sc)
-    acc.add_verdicts(None, None)  # the run reports breakaway_ordered_at_s, as shipsync sim does
-    for m in sorted(breakaways, key=lambda m: m.stamp):  # the first one ordered, by the controller or the monitor
-        acc.add_verdicts(m if m.KIND == "Mode" else None, m if m.KIND == "Safety" else None)
-    main, supply = states["main"], states["supply"]
-    ks = sorted(set(main) & set(supply))
-    for k in ks:
-        acc.add(k, main[k], supply[k])
-    if est is not None:
-        acc.add_estimate(est)
-    return acc.result(wall_s), sc.steps + 1 - len(ks)
+    def __init__(self, sc: Any) -> None:
+        from shipsync.engine.metrics import MetricsAccumulator
+
+        self.sc, self.dt = sc, sc.dt
+        self.acc = MetricsAccumulator(sc)
+        self.horizon = math.ceil(sc.watchdog.reject_older_than_s / sc.dt) + 2
+        self.pending: dict[int, dict[str, ShipState]] = {}
+        self.next_k = 0    # the first tick not yet added nor given up
+        self.newest = -1
+        self.added = 0
+
+    def add(self, st: ShipState) -> int:
+        """A state the reader accepted (the newest for its tick wins, as before); returns its tick."""
+        k = round(st.stamp / self.dt)
+        if k >= self.next_k:
+            self.pending.setdefault(k, {})[st.ship] = st
+            self.newest = max(self.newest, k)
+            self._flush(self.newest - self.horizon)
+        return k
+
+    def _flush(self, give_up_to: float) -> None:
+        while self.pending or self.next_k <= give_up_to:
+            both = self.pending.get(self.next_k)
+            if both is not None and len(both) == 2:
+                self.acc.add(self.next_k, both["main"], both["supply"])
+                self.added += 1
+            elif self.next_k > give_up_to:
+                return  # may still complete
+            self.pending.pop(self.next_k, None)
+            self.next_k += 1
+
+    def result(self, est: Estimate | None, wall_s: float, breakaways: list[Any]) -> tuple[dict[str, Any], int]:
+        """Everything pending added; the metrics and the ticks without both states."""
+        self._flush(max(self.pending, default=-1))
+        acc = self.acc
+        acc.add_verdicts(None, None)  # the run reports breakaway_ordered_at_s, as shipsync sim does
+        for m in sorted(breakaways, key=lambda m: m.stamp):  # the first one, by the controller or the monitor
+            acc.add_verdicts(m if m.KIND == "Mode" else None, m if m.KIND == "Safety" else None)
+        if est is not None:
+            acc.add_estimate(est)
+        return acc.result(wall_s), self.sc.steps + 1 - self.added
 
 
 def _bus_stats(out: Path, children: list[Child]) -> dict[str, Any]:
@@ -534,7 +567,7 @@ def run(args: argparse.Namespace) -> int:
         for c in launcher.children:
             assert c.thread is not None
             c.thread.start()
-        states: dict[str, dict[int, ShipState]] = {"main": {}, "supply": {}}
+        states = StateStream(sc)
         last_est: Estimate | None = None
         breakaways: list[Any] = []  # BREAKAWAY modes and verdicts seen (the first is the run's)
         first_step_s: float | None = None
@@ -555,7 +588,6 @@ def run(args: argparse.Namespace) -> int:
                 announcer = threading.Thread(target=_announce, args=(session, run_id, sc.dt, stop),
                                              name="announce-start", daemon=True)
                 announcer.start()
-            dt = sc.dt
             finished_at: float | None = None
             while True:
                 # a launcher that lags behind the states (on a busy machine the queue never runs dry)
@@ -575,7 +607,7 @@ def run(args: argparse.Namespace) -> int:
                         continue
                     if first_step_s is None:
                         first_step_s = time.monotonic() - launcher.t0
-                    states[msg.ship][k_msg := round(msg.stamp / dt)] = msg
+                    k_msg = states.add(msg)
                     resume.add(msg)
                     _kill_listeners(launcher, k_msg)
                 if stop:
@@ -604,8 +636,8 @@ def run(args: argparse.Namespace) -> int:
                         if getattr(r.msg, "mode", getattr(r.msg, "verdict", None)) == ModeKind.BREAKAWAY:
                             breakaways.append(r.msg)
                     else:
-                        states[r.msg.ship][round(r.msg.stamp / dt)] = r.msg
-            metrics, lost = _metrics(sc, states, last_est, wall, breakaways)
+                        states.add(r.msg)
+            metrics, lost = states.result(last_est, wall, breakaways)
             from shipsync.engine.metrics import write_metrics
 
             write_metrics(out / "metrics.json", metrics)

@@ -419,3 +419,18 @@ def test_the_launchers_reader_judges_stamps_by_its_own_clock(free_port: Callable
             assert got[1] == [(TICK, True), ("state/main", True), ("state/main", True)], (lockstep, got)
             assert got[0] == [(TICK, True), ("state/main", True), ("state/main", False)], (lockstep, got)
             assert "future" in readers[0].last_reject
+
+
+def test_samples_stay_bounded_with_exact_count_sum_max_and_representative_percentiles() -> None:
+    from shipsync.runtime.service import Samples
+
+    s = Samples(cap=1000)
+    values = [float((i * 7919) % 10007) for i in range(1_000_000)]  # a permutation-like spread, 0…10006
+    for x in values:
+        s.append(x)
+    assert len(s) == 1_000_000 and s.total == sum(values) and s.max == max(values)
+    assert 500 <= len(s.values) <= 1000  # bounded however long the run
+    kept = s.sorted()
+    exact = sorted(values)
+    for q in (50, 99):
+        assert abs(percentile(kept, q) - percentile(exact, q)) <= 0.02 * exact[-1]

@@ -397,3 +397,47 @@ def test_byte_compile_caches_every_module_of_the_project_fresh() -> None:
         st = src.stat()
         assert int.from_bytes(header[:4], "little") == int(st.st_mtime) & 0xFFFFFFFF, src
         assert int.from_bytes(header[4:], "little") == st.st_size & 0xFFFFFFFF, src
+
+
+def test_the_launchers_state_stream_equals_the_whole_run_in_bounded_memory() -> None:
+    """States out of order, one tick with a ship missing, late ones within the reader's horizon: the same
+    digest and metrics as the states gathered per tick for the whole run, never more than the horizon
+    pending."""
+    import random as random_mod
+
+    from shipsync.config.scenario import load_scenario
+    from shipsync.engine.metrics import MetricsAccumulator
+    from shipsync.engine.sim import run_scenario
+    from shipsync.services.up import StateStream
+
+    sc = load_scenario("faults").with_overrides(duration_s=30.0)
+    got: list[object] = []
+
+    def hook(d: object) -> object:
+        def on(_k: int, _t: float) -> None:
+            got.extend([d.latest["state/main"], d.latest["state/supply"]])  # type: ignore[attr-defined]
+        return on
+
+    run_scenario(sc, None, mcap=False, on_tick=hook)
+    rng = random_mod.Random(3)
+    arrivals = [m for m in got if not (m.ship == "supply" and round(m.stamp / sc.dt) == 100)]  # type: ignore[attr-defined]
+    for i in range(len(arrivals) - 1):  # neighbours swapped, some held back up to 3 s
+        if rng.random() < 0.3:
+            arrivals[i], arrivals[i + 1] = arrivals[i + 1], arrivals[i]
+    for i in sorted(rng.sample(range(len(arrivals) - 60), 20), reverse=True):  # 20 held back 3 s (30 ticks)
+        arrivals.insert(i + 60, arrivals.pop(i))
+    stream, most = StateStream(sc), 0
+    for m in arrivals:
+        stream.add(m)  # type: ignore[arg-type]
+        most = max(most, len(stream.pending))
+    metrics, lost = stream.result(None, 1.0, [])
+    ref = MetricsAccumulator(sc)
+    ref.add_verdicts(None, None)
+    states = {"main": {}, "supply": {}}
+    for m in arrivals:
+        states[m.ship][round(m.stamp / sc.dt)] = m  # type: ignore[attr-defined]
+    ks = sorted(set(states["main"]) & set(states["supply"]))
+    for k in ks:
+        ref.add(k, states["main"][k], states["supply"][k])
+    assert metrics == ref.result(1.0) and lost == sc.steps + 1 - len(ks) == 1
+    assert most <= stream.horizon + 1

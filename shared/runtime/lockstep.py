@@ -39,7 +39,7 @@ from typing import Any
 
 from shipsync.nodes.graph import STEPPED
 from shipsync.runtime.bus import AliveWatcher, BusOptions, Reader, Writer, declare_alive, session_scope
-from shipsync.runtime.service import LockstepError, StopFlag, percentile, stop_on_signals
+from shipsync.runtime.service import LockstepError, Samples, StopFlag, percentile, stop_on_signals
 from shipsync.wire.contract import ACK, HEALTH, TICK, Health, KeySeq, Tick, kind_for_suffix, prepare
 
 
@@ -93,7 +93,7 @@ class Clock:
     def __init__(self, bus: BusOptions, opts: ClockOptions, stop: StopFlag,
                  log: Callable[[str], None]) -> None:
         self.bus, self.opts, self.stop, self.log = bus, opts, stop, log
-        self.periods_ms: list[float] = []
+        self.periods_ms = Samples()  # bounded: a day-long run keeps a systematic sample
         self.lock = threading.Lock()
         self.done = threading.Event()
         self.due = threading.Event()  # paced runs: the main thread sends the next tick
@@ -273,8 +273,8 @@ class Clock:
         if self.error is not None:
             raise self.error
         wall = time.monotonic() - self.t_start
-        p = sorted(self.periods_ms)
-        self.log(f"clock: {len(p)} ticks in {wall:.2f} s ({len(p) / wall if wall > 0 else 0:.0f} ticks/s), "
+        p, n = self.periods_ms.sorted(), len(self.periods_ms)
+        self.log(f"clock: {n} ticks in {wall:.2f} s ({n / wall if wall > 0 else 0:.0f} ticks/s), "
                  f"tick period p50/p99 {percentile(p, 50):.3f}/{percentile(p, 99):.3f} ms")
         return 0
 

@@ -158,15 +158,53 @@ def percentile(sorted_values: list[float], q: float) -> float:
 
 
 MAX_MARKS = 10_000  # overrun times kept per run
+MAX_SAMPLES = 100_000  # values kept per statistic of a run: a longer run keeps a systematic sample
+
+
+class Samples:
+    """A run's values of one statistic in bounded memory: past ``cap`` values it keeps every other one
+    and from then on takes every other new one (every 2nd, 4th, … value: a systematic sample, whose
+    percentiles stand for the run's), as the metrics series does; the count, sum and max stay exact."""
+
+    __slots__ = ("cap", "max", "n", "stride", "total", "values")
+
+    def __init__(self, cap: int = MAX_SAMPLES) -> None:
+        self.cap = cap
+        self.values: list[float] = []
+        self.stride = 1
+        self.n = 0
+        self.total = 0.0
+        self.max = 0.0
+
+    def append(self, x: float) -> None:
+        self.n += 1
+        self.total += x
+        if self.n == 1 or x > self.max:
+            self.max = x
+        if (self.n - 1) % self.stride:
+            return
+        v = self.values
+        if len(v) >= self.cap:  # full: halve what is kept, and the rate of taking
+            del v[1::2]
+            self.stride *= 2
+            if (self.n - 1) % self.stride:
+                return
+        v.append(x)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def sorted(self) -> list[float]:
+        return sorted(self.values)
 
 
 @dataclass
 class Stats:
     """Jitter (wake lateness), overruns and latency: per health window and over the whole run."""
 
-    lateness_ms: list[float] = field(default_factory=list)
-    latency_ms: list[float] = field(default_factory=list)
-    input_wait_ms: list[float] = field(default_factory=list)
+    lateness_ms: Samples = field(default_factory=Samples)
+    latency_ms: Samples = field(default_factory=Samples)
+    input_wait_ms: Samples = field(default_factory=Samples)
     window_lateness: list[float] = field(default_factory=list)
     window_latency: list[float] = field(default_factory=list)
     steps: int = 0
@@ -204,15 +242,15 @@ class Stats:
         return rate, late, lat
 
     def summary(self) -> dict[str, Any]:
-        late, lat, wait = sorted(self.lateness_ms), sorted(self.latency_ms), sorted(self.input_wait_ms)
+        late, lat, wait = self.lateness_ms.sorted(), self.latency_ms.sorted(), self.input_wait_ms.sorted()
         return {
             "input_wait_p50_ms": percentile(wait, 50), "input_wait_p99_ms": percentile(wait, 99),
             "steps": self.steps, "overruns": self.overruns, "overrun_at_ns": self.overrun_at_ns,
             "warmups": self.warmups,
             "jitter_p50_ms": percentile(late, 50), "jitter_p99_ms": percentile(late, 99),
-            "jitter_max_ms": late[-1] if late else 0.0,
-            "latency_n": len(lat), "latency_p50_ms": percentile(lat, 50),
-            "latency_p99_ms": percentile(lat, 99), "latency_max_ms": lat[-1] if lat else 0.0,
+            "jitter_max_ms": self.lateness_ms.max,
+            "latency_n": len(self.latency_ms), "latency_p50_ms": percentile(lat, 50),
+            "latency_p99_ms": percentile(lat, 99), "latency_max_ms": self.latency_ms.max,
         }
 
 

@@ -50,6 +50,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("view", "bench_view", "Viewing a recording", 600),
     Bench("memory", "bench_memory", "Memory against run length", 1200),
     Bench("batch", "bench_batch", "Campaign throughput: the batch engine", 1500),
+    Bench("secure", "bench_secure", "The cost of the secured default", 900),
 )
 BUDGET_S = 30 * 60
 
@@ -578,6 +579,25 @@ def render_memory(d: dict[str, Any]) -> Section:
     return s
 
 
+def render_secure(d: dict[str, Any]) -> Section:
+    s = Section("The cost of the secured default")
+    s.body += [f"`shipsync up` open (`--insecure`, peer to peer) against secured (the default: an embedded "
+               f"router with per-run logins and the graph's ACL), {d['pairs']} side-by-side pairs, alternating "
+               f"which goes first: lockstep for {f3(d['lockstep_duration'])} sim s, real time at "
+               f"{f3(d['rt_hz'])} Hz for {f3(d['rt_seconds'])} s. Medians over the pairs.", ""]
+    sm = d["summary"]
+    s.body += table(["", "lockstep tick p50 / p99 ms", "all alive s", "real-time latency p50 / p99 ms",
+                     "real-time jitter p50 ms"], [
+        [v, f"{f3(x['tick_p50_ms'])} / {f3(x['tick_p99_ms'])}", f3(x["alive_s"]),
+         f"{f3(x['rt_latency_p50_ms'])} / {f3(x['rt_latency_p99_ms'])}", f3(x["rt_jitter_p50_ms"])]
+        for v, x in sm.items()])
+    for what, key in (("lockstep tick p50, secured / open", "tick_p50_ratio"),
+                      ("real-time latency p50, secured / open", "rt_latency_p50_ratio")):
+        x = num(d.get(key))
+        s.figures.append(Figure(what, f3(x, "×"), "≤ 2×", verdict(None if x is None else x <= 2.0), "secure"))
+    return s
+
+
 def render_generic(title: str, d: Any) -> Section:
     s = Section(title)
     flat: list[list[str]] = []
@@ -602,7 +622,7 @@ def render_generic(title: str, d: Any) -> Section:
 
 RENDERERS: dict[str, Callable[[dict[str, Any]], Section]] = {
     "sim": render_sim, "bus": render_bus, "dora": render_dora, "logging": render_logging, "view": render_view,
-    "memory": render_memory, "batch": render_batch,
+    "memory": render_memory, "batch": render_batch, "secure": render_secure,
 }
 # figures each benchmark is expected to give, listed as not measured when it does not
 EXPECTED: dict[str, list[tuple[str, str]]] = {
@@ -618,6 +638,7 @@ EXPECTED: dict[str, list[tuple[str, str]]] = {
     "view": [("`shipsync view` on a 1-hour recording", "≥ 200×")],
     "memory": [("`shipsync sim` max RSS, 24 h vs 1 h", "flat (≤ +10 %)")],
     "batch": [("batch engine on paper, B ≥ 1000, per core vs the scalar engine", "≥ 50×")],
+    "secure": [("lockstep tick p50, secured / open", "≤ 2×"), ("real-time latency p50, secured / open", "≤ 2×")],
 }
 
 

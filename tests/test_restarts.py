@@ -156,3 +156,40 @@ def test_without_restart_a_dead_logger_leaves_the_run_going_and_is_named_at_the_
     assert "error: logger died mid-run and was not restarted (--restart no); run.mcap ends there" in text
     ref = run_faulted(_sc(10.0), [])
     assert json.loads((out / "metrics.json").read_text())["state_digest"] == ref.metrics["state_digest"]
+
+
+def _sim_times(path: Path, entity: str) -> list[float]:
+    """The sim_time stamps of an entity's rows in a .rrd, read with Rerun's own chunk reader."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: list[float] = []
+    for c in RrdReader(path).stream().to_chunks():
+        if not c.is_static and c.entity_path == entity:
+            out += [ns / 1e9 for ns in c.to_record_batch().column("sim_time").cast(pa.int64()).to_pylist()]
+    return sorted(out)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_killed_viewer_bridge_is_restarted_and_continues_in_run_1_rrd(tmp_path: Path, rerun_verify) -> None:
+    """``--viewer save --kill viewer@15 --restart on-failure``: the run completes bit for bit; run.rrd holds
+    the run up to the kill, run-1.rrd from the restart to the end, both valid to Rerun's own verifier, each
+    without a gap inside, and what is missing between them is the bridge's downtime only (2.4 s of sim time at
+    speed 2 on a quiet machine; under 10 s allowed for a loaded one)."""
+    out = tmp_path / "run"
+    code, text = run_up(out, "--viewer", "save", "--clock", "lockstep", "--duration", "30", "--speed", "2",
+                        "--kill", "viewer@15", "--restart", "on-failure", timeout_s=200.0)
+    assert code == 0, text[-3000:]
+    assert "killing viewer at tick 150 as asked (--kill)" in text
+    assert "viewer died (killed by SIGKILL); restarting it (1 of at most 3)" in text
+    assert json.loads((out / "metrics.json").read_text())["state_digest"] == run_faulted(_sc(30.0), []).metrics[
+        "state_digest"]
+    for name in ("run.rrd", "run-1.rrd"):
+        v = rerun_verify(out / name)
+        assert v.returncode == 0, (name, v.stderr[-2000:])
+    first, second = (_sim_times(out / n, "/thrust/main/commanded") for n in ("run.rrd", "run-1.rrd"))
+    assert first[0] == 0.0 and first[-1] <= 15.0 and math.isclose(second[-1], 30.0)
+    for seg in (first, second):  # every tick within a segment (the helm commands every tick)
+        assert all(math.isclose(b - a, 0.1, abs_tol=1e-6) for a, b in zip(seg, seg[1:], strict=False)), seg
+    assert 0.0 < second[0] - first[-1] < 10.0  # the downtime: kill, restart, the bridge's start-up (Rerun import)

@@ -177,8 +177,10 @@ def fanout_sweep(rounds: int, rtt_ms: float, most: int = 7) -> list[dict[str, An
 
 def run_up(scenario: Path, clock: str, duration: float, out: Path, extra: list[str] = (),  # type: ignore[assignment]
            cpus: set[int] | None = None) -> dict[str, Any]:
+    # real time: overruns are what is measured (bus.json), not a reason to fail the run (exit 3 otherwise)
+    rt = ["--allow-overruns"] if clock == "realtime" else []
     cmd = [PY, "-m", "shipsync", "up", str(scenario), "--clock", clock, "--duration", repr(duration),
-           "--out", str(out), "--no-logger", "--viewer", "none", *extra]
+           "--out", str(out), "--no-logger", "--viewer", "none", *rt, *extra]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     # ``cpus``: the launcher and everything it starts run on those CPUs only (children inherit it)
     pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))

@@ -177,6 +177,8 @@ def test_a_killed_viewer_bridge_is_restarted_and_continues_in_run_1_rrd(tmp_path
     the run up to the kill, run-1.rrd from the restart to the end, both valid to Rerun's own verifier, each
     without a gap inside, and what is missing between them is the bridge's downtime only (2.4 s of sim time at
     speed 2 on a quiet machine; under 10 s allowed for a loaded one)."""
+    from itertools import pairwise
+
     out = tmp_path / "run"
     code, text = run_up(out, "--viewer", "save", "--clock", "lockstep", "--duration", "30", "--speed", "2",
                         "--kill", "viewer@15", "--restart", "on-failure", timeout_s=200.0)
@@ -191,5 +193,5 @@ def test_a_killed_viewer_bridge_is_restarted_and_continues_in_run_1_rrd(tmp_path
     first, second = (_sim_times(out / n, "/thrust/main/commanded") for n in ("run.rrd", "run-1.rrd"))
     assert first[0] == 0.0 and first[-1] <= 15.0 and math.isclose(second[-1], 30.0)
     for seg in (first, second):  # every tick within a segment (the helm commands every tick)
-        assert all(math.isclose(b - a, 0.1, abs_tol=1e-6) for a, b in zip(seg, seg[1:], strict=False)), seg
+        assert all(math.isclose(b - a, 0.1, abs_tol=1e-6) for a, b in pairwise(seg)), seg
     assert 0.0 < second[0] - first[-1] < 10.0  # the downtime: kill, restart, the bridge's start-up (Rerun import)

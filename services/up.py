@@ -64,6 +64,7 @@ from shipsync.runtime.bus import (
     DEFAULT_RUN_ID,
     AliveWatcher,
     BusOptions,
+    BystanderClock,
     Reader,
     Writer,
     add_bus_arguments,
@@ -442,21 +443,54 @@ class RunFailedError(Exception):
     """A service died or never came alive; the message names it."""
 
 
-def _metrics(sc: Any, states: dict[str, dict[int, ShipState]], est: Estimate | None, wall_s: float,
-             breakaways: list[Any]) -> tuple[dict[str, Any], int]:
-    from shipsync.engine.metrics import MetricsAccumulator
+class StateStream:
+    """The run's metrics from the states as they come, in bounded memory (a day-long run holds no state per
+    tick): a tick goes into the accumulator, in tick order (the digest hashes in order), once both ships'
+    states of it are in; it is given up as lost once it is ``horizon`` ticks behind the newest state, older
+    than any state the reader still accepts (``reject_older_than_s`` by its own clock, which is at most a
+    tick behind the newest state). Pending are at most that many ticks."""
 
-    acc = MetricsAccumulator(sc)
-    acc.add_verdicts(None, None)  # the run reports breakaway_ordered_at_s, as shipsync sim does
-    for m in sorted(breakaways, key=lambda m: m.stamp):  # the first one ordered, by the controller or the monitor
-        acc.add_verdicts(m if m.KIND == "Mode" else None, m if m.KIND == "Safety" else None)
-    main, supply = states["main"], states["supply"]
-    ks = sorted(set(main) & set(supply))
-    for k in ks:
-        acc.add(k, main[k], supply[k])
-    if est is not None:
-        acc.add_estimate(est)
-    return acc.result(wall_s), sc.steps + 1 - len(ks)
+    def __init__(self, sc: Any) -> None:
+        from shipsync.engine.metrics import MetricsAccumulator
+
+        self.sc, self.dt = sc, sc.dt
+        self.acc = MetricsAccumulator(sc)
+        self.horizon = math.ceil(sc.watchdog.reject_older_than_s / sc.dt) + 2
+        self.pending: dict[int, dict[str, ShipState]] = {}
+        self.next_k = 0    # the first tick not yet added nor given up
+        self.newest = -1
+        self.added = 0
+
+    def add(self, st: ShipState) -> int:
+        """A state the reader accepted (the newest for its tick wins, as before); returns its tick."""
+        k = round(st.stamp / self.dt)
+        if k >= self.next_k:
+            self.pending.setdefault(k, {})[st.ship] = st
+            self.newest = max(self.newest, k)
+            self._flush(self.newest - self.horizon)
+        return k
+
+    def _flush(self, give_up_to: float) -> None:
+        while self.pending or self.next_k <= give_up_to:
+            both = self.pending.get(self.next_k)
+            if both is not None and len(both) == 2:
+                self.acc.add(self.next_k, both["main"], both["supply"])
+                self.added += 1
+            elif self.next_k > give_up_to:
+                return  # may still complete
+            self.pending.pop(self.next_k, None)
+            self.next_k += 1
+
+    def result(self, est: Estimate | None, wall_s: float, breakaways: list[Any]) -> tuple[dict[str, Any], int]:
+        """Everything pending added; the metrics and the ticks without both states."""
+        self._flush(max(self.pending, default=-1))
+        acc = self.acc
+        acc.add_verdicts(None, None)  # the run reports breakaway_ordered_at_s, as shipsync sim does
+        for m in sorted(breakaways, key=lambda m: m.stamp):  # the first one, by the controller or the monitor
+            acc.add_verdicts(m if m.KIND == "Mode" else None, m if m.KIND == "Safety" else None)
+        if est is not None:
+            acc.add_estimate(est)
+        return acc.result(wall_s), self.sc.steps + 1 - self.added
 
 
 def _bus_stats(out: Path, children: list[Child]) -> dict[str, Any]:
@@ -517,8 +551,11 @@ def run(args: argparse.Namespace) -> int:
         events: queue.SimpleQueue[Any] = queue.SimpleQueue()
         from shipsync.engine.validate import validator_for  # what is not a real state or estimate is not measured
 
-        reader = Reader(session, run_id, ("state/main", "state/supply", "est", "mode", "safety"), events=events,
-                        validator=validator_for(sc))
+        # queued with their arrival time: the reader judges stamps by its own clock (BystanderClock)
+        reader = Reader(session, run_id, ("state/main", "state/supply", "est", "mode", "safety", TICK),
+                        validator=validator_for(sc),
+                        handler=lambda suffix, sample: events.put((suffix, sample, time.time_ns())))
+        own = BystanderClock(sc.dt, lockstep=args.clock == "lockstep", speed=args.speed or 1.0)
         alive = AliveWatcher(session, run_id)
         from shipsync.runtime.resume import StateCache
 
@@ -534,7 +571,7 @@ def run(args: argparse.Namespace) -> int:
         for c in launcher.children:
             assert c.thread is not None
             c.thread.start()
-        states: dict[str, dict[int, ShipState]] = {"main": {}, "supply": {}}
+        states = StateStream(sc)
         last_est: Estimate | None = None
         breakaways: list[Any] = []  # BREAKAWAY modes and verdicts seen (the first is the run's)
         first_step_s: float | None = None
@@ -555,17 +592,14 @@ def run(args: argparse.Namespace) -> int:
                 announcer = threading.Thread(target=_announce, args=(session, run_id, sc.dt, stop),
                                              name="announce-start", daemon=True)
                 announcer.start()
-            dt = sc.dt
             finished_at: float | None = None
             while True:
                 # a launcher that lags behind the states (on a busy machine the queue never runs dry)
                 # must still see a signal and a death in time
-                for suffix, sample in drain(events, CHECK_S):
-                    # a bystander that lags the run by design (it drains a queue): no clock of its own to
-                    # judge stamps by, so its validator judges them by the put tick of the bus header
-                    r = reader.decode(suffix, sample, None)
+                for suffix, sample, arrival_ns in drain(events, CHECK_S):
+                    r = _read(reader, own, suffix, sample, arrival_ns)
                     msg = r.msg
-                    if msg is None:
+                    if msg is None or suffix == TICK:
                         continue
                     if suffix == "est":
                         if last_est is None or msg.stamp >= last_est.stamp:
@@ -577,7 +611,7 @@ def run(args: argparse.Namespace) -> int:
                         continue
                     if first_step_s is None:
                         first_step_s = time.monotonic() - launcher.t0
-                    states[msg.ship][k_msg := round(msg.stamp / dt)] = msg
+                    k_msg = states.add(msg)
                     resume.add(msg)
                     _kill_listeners(launcher, k_msg)
                 if stop:
@@ -595,19 +629,19 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.1)  # the last states in flight
             while True:
                 try:
-                    suffix, sample = events.get_nowait()
+                    suffix, sample, arrival_ns = events.get_nowait()
                 except queue.Empty:
                     break
-                r = reader.decode(suffix, sample, None)
-                if r.msg is not None:
+                r = _read(reader, own, suffix, sample, arrival_ns)
+                if r.msg is not None and suffix != TICK:
                     if suffix == "est":
                         last_est = r.msg
                     elif suffix in ("mode", "safety"):
                         if getattr(r.msg, "mode", getattr(r.msg, "verdict", None)) == ModeKind.BREAKAWAY:
                             breakaways.append(r.msg)
                     else:
-                        states[r.msg.ship][round(r.msg.stamp / dt)] = r.msg
-            metrics, lost = _metrics(sc, states, last_est, wall, breakaways)
+                        states.add(r.msg)
+            metrics, lost = states.result(last_est, wall, breakaways)
             from shipsync.engine.metrics import write_metrics
 
             write_metrics(out / "metrics.json", metrics)
@@ -749,6 +783,18 @@ def _announce(session: Any, run_id: str, dt: float, stop: StopFlag) -> None:
         start_realtime(writer, ClockOptions(last_tick=0, dt=dt), stop)
     finally:
         writer.close()
+
+
+def _read(reader: Reader, own: BystanderClock, suffix: str, sample: Any, arrival_ns: int) -> Any:
+    """Decode a queued sample and validate it by the launcher's own clock (a tick, by its header: it is the
+    clock; once accepted it moves lockstep's clock on)."""
+    r = reader.decode(suffix, sample, validate=False)
+    if suffix == TICK:
+        r = reader.screen(r, None)
+        if r.msg is not None:
+            own.saw_tick(r.msg)
+        return r
+    return reader.screen(r, own.now_s(r, arrival_ns))
 
 
 def drain(events: queue.SimpleQueue[Any], budget_s: float) -> Iterator[Any]:

@@ -43,8 +43,9 @@ reject. The sender's clock is never trusted: a stamp is judged against ``now_s``
   in :attr:`reanchored`, in :meth:`summary`).
   Commands are checked against the receiving ship's own thrust limits.
 
-Without ``now_s`` (a receiver with no clock of its own: the lockstep tick itself, the launcher's
-bystander reader) a stamp is judged against the put tick of the header, with no period's allowance.
+Without ``now_s`` (a receiver with no clock of its own: the lockstep tick itself) a stamp is judged
+against the put tick of the header, with no period's allowance. The launcher's reader, which steps no
+ticks, has a clock of its own (:class:`shipsync.runtime.bus.BystanderClock`).
 In lockstep a service validates a message when it steps on it, with ``now_s`` the tick before that step
 (the tick it was put at), exactly as :func:`shipsync.engine.faults.run_faulted` does, so a lockstep run
 rejects exactly the same messages every time. :meth:`InputValidator.check_payload` runs the whole receive
@@ -273,7 +274,9 @@ class InputValidator:
             return f"unknown verdict {m.verdict}"
         if not -1.0 <= m.separation_m <= L.position_m or abs(m.closing_speed_m_s) > L.speed_m_s:
             return "separation or closing speed out of range"
-        for name in ("time_to_limit_s", "fix_age_s", "fixes_at_s"):
+        if not -1.0 <= m.station_error_m <= L.position_m:
+            return "station_error_m out of range"
+        for name in ("time_to_limit_s", "fix_age_s", "fixes_at_s", "station_lost_s"):
             if not -1.0 <= getattr(m, name) <= L.age_s:
                 return f"{name} out of range"
         for name in ("eta_main", "eta_supply"):

@@ -245,7 +245,8 @@ def run_real(case: Case, out: Path, *, timeout_s: float = 240.0) -> tuple[int, s
 
 def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
     """What a run's MCAP holds, read with the mcap library and its protobuf decoder (CRCs checked):
-    messages per channel, the logger's received count, the states, modes and fault events."""
+    messages per bus channel, the logger's received count, the states, modes and fault events, and the
+    messages per display channel (Foxglove's, outside the bus)."""
     from google.protobuf.message import DecodeError
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
@@ -256,6 +257,7 @@ def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
     faults: dict[str, int] = {}
     isolated: dict[str, float] = {}  # SHIP/REFERENCE → when the vote isolated it
     undecodable = 0
+    display: dict[str, int] = {}
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
     prefix_len: int | None = None
@@ -269,8 +271,11 @@ def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
         reader = make_reader(f, validate_crcs=True)
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             topic = channel.topic
+            if not topic.startswith("shipsync/"):  # Foxglove's display channels: not bus traffic
+                display[topic] = display.get(topic, 0) + 1
+                continue
             if prefix_len is None:
-                prefix_len = len("/".join(topic.split("/")[:2])) + 1 if topic.startswith("shipsync/") else 0
+                prefix_len = len("/".join(topic.split("/")[:2])) + 1
             suffix = topic[prefix_len:]
             counts[suffix] = counts.get(suffix, 0) + 1
             dec = decoders.get(channel.id)
@@ -294,7 +299,7 @@ def read_run(path: Path, dt: float = 0.1) -> dict[str, Any]:
             else:
                 faults[msg.kind] = faults.get(msg.kind, 0) + 1
     return {"counts": counts, "received": received, "states": states, "modes": modes, "faults": faults,
-            "undecodable": undecodable, "messages": sum(counts.values()), "isolated": isolated}
+            "undecodable": undecodable, "messages": sum(counts.values()), "isolated": isolated, "display": display}
 
 
 def row_from_real(case: Case, sc: Scenario, out: Path) -> Row:

@@ -77,8 +77,10 @@ def test_fault_case_over_real_processes(case: Case, tmp_path: Path) -> None:
     else:
         assert brk is None, f"breakaway at {brk} s"
         assert real.modes[-1][1] == ModeKind.SYNCHRONIZED  # recovered once the faults stopped
-    # the recording: every message the logger received, and every message that reached the bus
+    # the recording: every message the logger received, and every message that reached the bus (the
+    # Foxglove display channels beside them are the logger's own, not bus traffic)
     assert rec["messages"] == rec["received"]
+    assert rec["display"].get("/foxglove/tf", 0) > 0
     wire = ref.extra["wire"]
     for key, n in wire.items():
         if key.startswith(DATA_KEYS):

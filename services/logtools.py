@@ -65,7 +65,10 @@ def summarize(path: Path, *, verify: bool = False) -> dict[str, Any]:
             "log_time": "wall clock (old layout)" if legacy else "sim time, epoch 0",
             "sim_start_s": sim_span[0] if sim_span else None, "sim_end_s": sim_span[1] if sim_span else None,
             "sim_span_s": sim_span[1] - sim_span[0] if sim_span else 0.0,
-            "messages": rec.message_count, "chunks": len(chunks),
+            # bus messages; the display channels (Foxglove's, outside the bus) are counted apart
+            "messages": sum(c.count for c in rec.channels.values() if c.bus),
+            "display_messages": sum(c.count for c in rec.channels.values() if not c.bus),
+            "chunks": len(chunks),
             "compression": sorted({c.compression or "none" for c in chunks}),
             "channels": channels,
             "schemas": [{"id": s.id, "name": s.name, "encoding": s.encoding, "bytes": len(s.data)}
@@ -164,8 +167,9 @@ def _print_info(s: dict[str, Any]) -> None:
     if s["messages"] and tb == "wall":
         p(f"wall time   {_fmt_time(s['start_ns'], tb)} → {_fmt_time(s['end_ns'], tb)}"
           f"   duration {s['duration_s']:.3f} s (log times of the old layout are wall clock)")
+    display = f", and {s['display_messages']} on the display channels" if s.get("display_messages") else ""
     p(f"messages    {s['messages']} on {len(s['channels'])} channels in {s['chunks']} chunks "
-      f"({', '.join(s['compression']) or 'none'})")
+      f"({', '.join(s['compression']) or 'none'}){display}")
     st = s["status"]
     if st:
         p(f"closed      {st.get('status', '?')}   received {st.get('received', '?')}   "

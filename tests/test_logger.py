@@ -128,8 +128,8 @@ def test_every_published_message_is_recorded_byte_identical_in_order(free_port: 
     for topic, msgs in want.items():
         assert [(d, s) for d, s, _t in got[topic]] == msgs, topic
     assert sum(len(v) for v in want.values()) == len(published) > 3000 * 5
-    # the logger's own health is recorded too, nothing else
-    assert set(got) - set(want) == {f"shipsync/{run_id}/health/logger"}
+    # the logger's own health is recorded too, and its Foxglove display of the states; nothing else
+    assert set(got) - set(want) == {f"shipsync/{run_id}/health/logger", "/foxglove/tf", "/foxglove/scene"}
 
     from shipsync.log import mcaplog
 

@@ -48,7 +48,10 @@ def test_info_json_and_table_agree_with_the_mcap_library(sim_run: Path) -> None:
     s = json.loads(res.stdout)
     want = _counts(sim_run)
     assert {c["suffix"]: c["count"] for c in s["channels"]} == dict(want)
-    assert s["messages"] == sum(want.values())
+    # bus messages, and Foxglove's display channels (outside shipsync/) apart
+    display = sum(n for k, n in want.items() if k.startswith("/foxglove/"))
+    assert display > 0 and s["display_messages"] == display
+    assert s["messages"] == sum(want.values()) - display
     with sim_run.open("rb") as f:
         summary = SeekingReader(f).get_summary()
         assert summary is not None and summary.statistics is not None
@@ -89,7 +92,7 @@ def test_recover_a_truncated_run_then_info_reads_it(sim_run: Path, tmp_path: Pat
     full = _counts(sim_run)
     assert 0 < sum(got.values()) < sum(full.values())
     assert all(got[k] <= full[k] for k in got)
-    assert s["messages"] == sum(got.values()) and s["verify"]["ok"]
+    assert s["messages"] + s["display_messages"] == sum(got.values()) and s["verify"]["ok"]
     assert s["status"]["status"] == "recovered" and s["run"]["scenario_name"] == "paper"
     assert s["attachments"][0]["name"] == "paper.toml"
     # recovering again refuses to overwrite, unless asked

@@ -271,8 +271,9 @@ def test_a_drifting_dgnss_is_isolated_before_the_station_error_exceeds_2_m() -> 
     dt = 1.0 / sc.sensor_hz
     n = drift_isolation_samples(0.5 * dt, refs.voter.threshold(1), refs.voter.W, refs.voter.confirm)
     assert abs(st["dgnss2"].since - (300.0 + (n - 1) * dt)) <= 2 * dt + 1e-9
-    assert max(e for t, e in err if t <= st["dgnss2"].since) < 2.0
-    assert max(e for t, e in err if t >= 100.0) < 2.0
+    # (from the drift's start to its isolation, and over the evaluation window, the approach over)
+    assert max(e for t, e in err if 300.0 <= t <= st["dgnss2"].since) < 2.0
+    assert max(e for t, e in err if t >= sc.evaluation.start_s) < 2.0
     alone = _write_alone(sc)
     m = run_scenario(alone, None, mcap=False).metrics
     assert m["max_error_xy_m"] > 20.0  # the control check: the drift is dangerous when followed

@@ -237,6 +237,8 @@ def _read_raw(path: Path) -> tuple[dict[str, int], dict[str, list[Any]]]:
     factory, decoders = DecoderFactory(), {}
     with path.open("rb") as f:
         for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+            if not channel.topic.startswith("shipsync/"):  # Foxglove's display channels: not the wire
+                continue
             suffix = channel.topic.removeprefix("shipsync/sim/")
             counts[suffix] += 1
             if suffix.startswith(("faults/", "state/")):

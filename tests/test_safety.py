@@ -9,6 +9,7 @@ import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -155,6 +156,7 @@ def test_the_controller_obeys_the_monitor_and_breaks_away_blind(sc: Scenario) ->
     danger it thrusts open loop, ahead and away from the main ship as the raw fixes place it (here the
     supply ship is to port: away is negative sway)."""
     node, dt = ControllerNode(sc, sc.seed), sc.dt
+    node.step(0, {})
     for k in range(1, 20):
         node.step(k, {"est": estimate((k - 1) * dt, corrected=True, meas_age=0.1, seq=k)})
     assert node.mode == ModeKind.SYNCHRONIZED
@@ -170,6 +172,24 @@ def test_the_controller_obeys_the_monitor_and_breaks_away_blind(sc: Scenario) ->
                   (40.0, 0.0, 0.0), (40.0, -60.0, 0.0), 0.1, 2.0)
     node.step(21, {"est": estimate(2.0, corrected=True, meas_age=0.1, seq=21), "safety": calm})
     assert node.mode == ModeKind.BREAKAWAY and not node.blind  # latched; steers by the estimates again
+
+
+def test_a_controller_restarted_mid_run_claims_nothing_before_the_monitor_speaks(sc: Scenario) -> None:
+    """Found by the fault-combination property: a controller restarted while the station was lost said
+    SYNCHRONIZED for two ticks, before the monitor's next verdict reached it. Started after tick 0 it is
+    DEGRADED until a verdict comes, and then follows it (here the station is kept: SYNCHRONIZED once its
+    inputs have been fresh for recover_after_s)."""
+    node, dt = ControllerNode(sc, sc.seed), sc.dt
+    node.step(400, {"est": estimate(39.9, corrected=True, meas_age=0.1, seq=400)})
+    assert node.mode == ModeKind.DEGRADED and "no word from the safety monitor" in node.reason
+    kept = Safety(40.0, "monitor", 400, 50.0, 0.0, -1.0, int(ModeKind.SYNCHRONIZED), False, "",
+                  (40.0, 0.0, 0.0), (40.0, -50.0, 0.0), 0.1, 40.0)
+    k = 401
+    while k < 400 + round((sc.watchdog.recover_after_s + 1.0) / dt):
+        node.step(k, {"est": estimate((k - 1) * dt, corrected=True, meas_age=0.1, seq=k),
+                      "safety": replace(kept, stamp=(k - 1) * dt, seq=k)})
+        k += 1
+    assert node.mode == ModeKind.SYNCHRONIZED
 
 
 def test_breakaway_without_any_estimate_still_moves(sc: Scenario) -> None:

@@ -176,7 +176,10 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any, Any, str]]] = {
                             "the current closing speed)"),
         "closing_window_s": (NUM, 5.0, _pos, "must be > 0 (the closing speed is the slope of a line fitted to "
                              "this long of separations)"),
-        "station_error_m": (NUM, 6.0, _pos, "must be > 0 (the station is lost while most raw station errors "
+        # the station-keeping accuracy the controller holds in this sea, with room: the paper's law has no
+        # integral action and sits 10–14 m off in a 0.5 m/s current (docs/BASELINE.md), so a tighter default
+        # would order breakaways in plain currents; a scenario that holds better says so (faults: 6 m)
+        "station_error_m": (NUM, 15.0, _pos, "must be > 0 (the station is lost while most raw station errors "
                             "of the last station_window_s exceed this, m: SYNCHRONIZED no longer)"),
         "station_window_s": (NUM, 5.0, _pos, "must be > 0 (the station error is judged over this long of "
                              "fixes)"),

@@ -565,6 +565,7 @@ class ControllerNode:
         self.steer_age = w.reject_older_than_s  # the blind breakaway steers by fixes no older than this
         self.side = 1.0 if self.offset.r[1] >= 0.0 else -1.0  # the station's side, until a fix says better
         self.safety_at: float | None = None  # stamp of the newest safety verdict (None: none yet)
+        self.heed_monitor = sc.safety.monitor
 
     def _info_age(self, t: float, inbox: Mapping[str, Any]) -> float | None:
         """Age of the newest measurement behind what the law would use now (None: nothing yet). For law (6),
@@ -628,6 +629,9 @@ class ControllerNode:
             self.safety_at = safety.stamp
         if self.safety_at is not None and t - self.safety_at > self.degraded_after:
             return f"no word from the safety monitor for {t - self.safety_at:.1f} s"
+        if self.safety_at is None and self.first_k and self.heed_monitor:
+            # a controller (re)started mid-run: nothing backs a claim until the monitor's first verdict
+            return "restarted: no word from the safety monitor yet"
         if safety is not None and safety.verdict == _DEGRADED:
             return f"safety monitor: {safety.reason}"
         return ""

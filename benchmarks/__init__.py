@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import socket
 import statistics
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,3 +60,15 @@ def emit(result: dict[str, Any]) -> None:
 def log(msg: str) -> None:
     """Progress goes to stderr so that stdout stays one JSON object."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    """Stop a run started by a benchmark the way a user would (SIGINT: it finishes its files), by pid;
+    killed if it has not ended within a minute."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import signal
 import socket
 import subprocess
 import sys
@@ -37,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import ROOT, emit, free_port, log, percentile
+from benchmarks import stop as stop_run
 
 PY = sys.executable
 SHOWN = ("state/main", "state/supply", "meas/main", "meas/supply", "est", "cmd/main", "cmd/supply", "mode")
@@ -105,13 +105,7 @@ def one_run(speed: float, duration: float | None, tmp: Path, browser: bool) -> d
         stop.set()
         for t in threads:
             t.join(timeout=30)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+        stop_run(proc)
     a = read_arrivals(arrivals)
     mcap = out / "run.mcap"
     lat = latencies(a, mcap).tolist()

@@ -14,7 +14,6 @@ Prints one JSON object (what was written, how long each took).
 from __future__ import annotations
 
 import argparse
-import signal
 import subprocess
 import sys
 import tempfile
@@ -22,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks import ROOT, emit, free_port, log
+from benchmarks import ROOT, emit, free_port, log, stop
 
 PY = sys.executable
 OUT = ROOT / "docs" / "screenshots"
@@ -39,16 +38,6 @@ def _wait_for(log_path: Path, text: str, proc: subprocess.Popen[bytes], timeout:
         if proc.poll() is not None or time.monotonic() > deadline:
             raise RuntimeError(f"no {text!r} ({proc.poll()}): {log_path.read_text()[-2000:]}")
         time.sleep(0.2)
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 def recording(tmp: Path, out: Path) -> dict[str, Any]:
@@ -72,7 +61,7 @@ def recording(tmp: Path, out: Path) -> dict[str, Any]:
         snap = snapshot(_url(web, grpc), width=WIDTH, height=HEIGHT, timeout=900, settle=5.0, until_state=loaded,
                         stable_s=5.0)
     finally:
-        _stop(proc)
+        stop(proc)
     out.write_bytes(snap.png)
     return {"out": str(out.relative_to(ROOT)), "seconds": round(snap.seconds, 1)}
 
@@ -96,7 +85,7 @@ def live(tmp: Path, out: Path, at_s: float) -> dict[str, Any]:
 
         snap = snapshot(_url(web, grpc), width=WIDTH, height=HEIGHT, timeout=900, settle=2.0, until_state=far_enough)
     finally:
-        _stop(proc)
+        stop(proc)
     out.write_bytes(snap.png)
     rng = ViewerState.parse(snap.state).ranges.get("sim_time") if snap.state else None
     return {"out": str(out.relative_to(ROOT)), "seconds": round(snap.seconds, 1),

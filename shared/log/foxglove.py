@@ -44,7 +44,7 @@ from functools import cache
 from typing import Any
 
 from shipsync.ship.hull import PAPER_HULL, Hull
-from shipsync.wire.contract import SHIPS
+from shipsync.wire.contract import SHIPS, file_descriptor_set
 
 TF_TOPIC = "/foxglove/tf"
 SCENE_TOPIC = "/foxglove/scene"
@@ -108,21 +108,7 @@ def proto_class(kind: str) -> Any:
 @cache
 def descriptor_set(kind: str) -> bytes:
     """Serialized ``FileDescriptorSet`` of a display kind (with its dependencies): the MCAP schema data."""
-    from google.protobuf import descriptor_pb2
-
-    fds = descriptor_pb2.FileDescriptorSet()
-    seen: set[str] = set()
-
-    def visit(fd: Any) -> None:
-        if fd.name in seen:
-            return
-        seen.add(fd.name)
-        for dep in fd.dependencies:
-            visit(dep)
-        fd.CopyToProto(fds.file.add())
-
-    visit(proto_class(kind).DESCRIPTOR.file)
-    return fds.SerializeToString()
+    return file_descriptor_set(proto_class(kind).DESCRIPTOR.file)
 
 
 # --------------------------------------------------------------------------------------------

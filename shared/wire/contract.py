@@ -489,9 +489,14 @@ def proto_class(kind: str) -> Any:
 @cache
 def descriptor_set(kind: str) -> bytes:
     """Serialized ``FileDescriptorSet`` for a kind: the MCAP schema data (encoding ``protobuf``)."""
+    return file_descriptor_set(proto_class(kind).DESCRIPTOR.file)
+
+
+def file_descriptor_set(file: Any) -> bytes:
+    """Serialized ``FileDescriptorSet`` of a protobuf file descriptor with all its dependencies, each once,
+    dependencies first (what an MCAP protobuf schema holds)."""
     from google.protobuf import descriptor_pb2
 
-    cls = proto_class(kind)
     fds = descriptor_pb2.FileDescriptorSet()
     seen: set[str] = set()
 
@@ -501,10 +506,9 @@ def descriptor_set(kind: str) -> bytes:
         seen.add(fd.name)
         for dep in fd.dependencies:
             visit(dep)
-        p = fds.file.add()
-        fd.CopyToProto(p)
+        fd.CopyToProto(fds.file.add())
 
-    visit(cls.DESCRIPTOR.file)
+    visit(file)
     return fds.SerializeToString()
 
 

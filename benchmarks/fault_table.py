@@ -58,6 +58,9 @@ class Case:
     scenario: str = ""                    # a file of benchmarks/faults/ (default: shared/scenarios/faults.toml)
     baseline: str = "no faults"           # the case whose run the error envelope is measured against
     isolates: str = ""                    # SHIP/REFERENCE the vote must isolate (and no other)
+    # in the test suite over real processes too (the sea's rows: one of each kind; the rest of them are checked
+    # in one process, which lockstep equals bit for bit, to keep the suite within its time)
+    processes: bool = True
 
     def path(self) -> Path:
         return CASE_SCENARIOS / self.scenario if self.scenario else SCENARIO
@@ -128,13 +131,13 @@ CASES: list[Case] = [
     Case("bow tunnel thruster lost at 15 s", scenario="thruster-lost.toml", baseline="on thrusters, no faults",
          allowance_m=THRUSTER_ALLOWANCE_M),
     Case("port azimuth stuck at 200 kN from 15 s", scenario="thruster-stuck.toml",
-         baseline="on thrusters, no faults", allowance_m=THRUSTER_ALLOWANCE_M),
+         baseline="on thrusters, no faults", allowance_m=THRUSTER_ALLOWANCE_M, processes=False),
     Case("starboard azimuth reduced to 30 % from 15 s", scenario="thruster-reduced.toml",
-         baseline="on thrusters, no faults", allowance_m=THRUSTER_ALLOWANCE_M),
+         baseline="on thrusters, no faults", allowance_m=THRUSTER_ALLOWANCE_M, processes=False),
     Case("3 DGNSS + laser voted, no faults", scenario="references.toml", suite=False,
          note="the reference rows' reference"),
     *[Case(f"reference {what}", scenario=f"reference-{kind}.toml", baseline="3 DGNSS + laser voted, no faults",
-           allowance_m=REFERENCE_ALLOWANCE_M, isolates=f"supply/{ref}")
+           allowance_m=REFERENCE_ALLOWANCE_M, isolates=f"supply/{ref}", processes=kind == "drift")
       for kind, ref, what in (("jump", "dgnss1", "dgnss1 jumps 8 m for 10 s"),
                               ("drift", "dgnss2", "dgnss2 drifts 0.5 m/s"),
                               ("bias", "laser", "laser steps 5 m towards the main ship"),

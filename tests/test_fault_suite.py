@@ -23,7 +23,8 @@ from benchmarks.fault_table import CASES, SAFETY_SEPARATION_M, Case, Row, measur
 
 pytestmark = pytest.mark.slow
 
-SUITE = [c for c in CASES if c.suite]
+SUITE = [c for c in CASES if c.suite and c.processes]
+IN_PROCESS = [c for c in CASES if c.suite and not c.processes]
 DATA_KEYS = ("state/", "pose/", "meas/", "est", "cmd/", "mode", "faults/", "refs/", "thrusters/")
 BASELINES: dict[str, Row] = {}
 
@@ -87,6 +88,27 @@ def test_fault_case_over_real_processes(case: Case, tmp_path: Path) -> None:
             assert rec["counts"].get(key, 0) == n, key
     assert set(rec["counts"]) >= {k for k in wire if k.startswith(DATA_KEYS)}
 
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("case", IN_PROCESS, ids=[c.name for c in IN_PROCESS])
+def test_sea_fault_case_in_one_process(case: Case) -> None:
+    """The sea's rows not run over processes (one thruster and one reference row are, above): the same
+    envelopes on the one-process faulted run, which lockstep reproduces bit for bit."""
+    baseline = baseline_of(case)
+    row = measure(case, scenario(case))
+    assert sum(row.faults.values()) > 0 or not case.faults
+    envelope = baseline.max_error_m + case.allowance_m
+    assert row.max_error_m <= envelope, f"max sync error {row.max_error_m:.2f} m > {envelope:.2f} m"
+    assert row.min_separation_m >= SAFETY_SEPARATION_M
+    if case.isolates:
+        assert set(row.extra["isolated"]) == {case.isolates}
+        t, _why = row.extra["isolated"][case.isolates]
+        assert 15.0 <= t <= 15.0 + 5.0
+    else:
+        assert not row.extra["isolated"]
+    assert row.breakaway_s is None, f"breakaway at {row.breakaway_s} s"
+    assert row.modes[-1][1] == ModeKind.SYNCHRONIZED
 
 
 @pytest.mark.timeout(120)

@@ -91,7 +91,7 @@ services:
 
   clock:   # real time: waits until every service holds its liveliness token, then announces tick 0
     <<: *service
-    command: ["shipsync-clock", "--clock", "realtime", "--wait-for", "logger,viewer", "--mode", "client",
+    command: ["shipsync-clock", "--clock", "realtime", "--wait-for", "logger,viewer", "--keep-states", "--mode", "client",
               "--connect", "${SHIPSYNC_ROUTER:-tcp/router:7447}", "--run-id", "${SHIPSYNC_RUN_ID:-fleet}",
               "--scenario", "${SHIPSYNC_SCENARIO:-paper}"]
     secrets: [clock]

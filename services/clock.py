@@ -70,7 +70,18 @@ def main(args: argparse.Namespace) -> int:
         )
         one_receive_thread()  # before its session opens
         stop = StopFlag()
-        clock = Clock(bus_options(args, service="clock"), opts, stop, default_log)
+        bus = bus_options(args, service="clock")
+        keeper = None
+        if args.keep_states:  # where no shipsync up is, the clock keeps the states restarted plants resume from
+            from shipsync.engine.validate import validator_for
+            from shipsync.runtime.resume import StateKeeper
+
+            run_id = bus.run_id
+
+            def keeper(session: Any) -> StateKeeper:
+                return StateKeeper(session, run_id, sc.dt, validator_for(sc))
+
+        clock = Clock(bus, opts, stop, default_log, keeper=keeper)
         lockstep = args.clock == "lockstep"
         t0 = time.monotonic()
         code = clock.run_lockstep() if lockstep else clock.run_realtime(sc.duration_s, opts.max_speed)
@@ -117,6 +128,9 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--rejoin-timeout", type=nonneg(finite=False), default=0.0, metavar="S",
                         help="a stepped service that goes away may rejoin (a restart) within S s; the "
                              "clock waits and puts its tick again (default 0: its loss ends the run)")
+    parser.add_argument("--keep-states", action="store_true",
+                        help="keep the ships' last states and serve them to a restarted plant, which resumes "
+                             "from its ship's last state (shipsync up's launcher does this; compose's clock)")
     parser.add_argument("--stats", default=None, metavar="FILE",
                         help="write the tick period statistics to FILE as JSON at exit")
     add_bus_arguments(parser)

@@ -11,7 +11,9 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.util
+import itertools
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -739,3 +741,82 @@ def test_a_realtime_run_through_the_router_converges(router: Router, tmp_path: P
     assert abs(m_via["min_separation_m"] - m_sim["min_separation_m"]) < 2.0, (m_via, m_sim)
     print(f"real time via router: final error {m_via['final_error_xy_m']:.3f} m "
           f"(sim {m_sim['final_error_xy_m']:.3f} m), {m_via['steps']}/{m_sim['steps']} steps paired")
+
+
+def _compose_argv(svc: dict[str, Any], env: dict[str, str]) -> list[str]:
+    """A compose service's command as this host would run it: ``${NAME:-default}`` from ``env``, the
+    console script from this venv."""
+    import re
+
+    argv = [re.sub(r"\$\{([A-Z_]+):-([^}]*)\}", lambda m: env.get(m.group(1), m.group(2)), a) for a in svc["command"]]
+    return [str(Path(PY).parent / argv[0]), *argv[1:]]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_compose_deployment_resumes_a_crashed_plant_from_the_clocks_kept_states(router: Router,
+                                                                                 tmp_path: Path) -> None:
+    """docker-compose.yml's own commands, each service its own process and Zenoh client of the
+    access-controlled router (no ``shipsync up``: compose has no launcher), real time at 2×: the supply
+    ship's plant crashes at 12 s and is started again as compose's ``restart: on-failure`` would. It asks
+    the bus for its ship's last state, the clock (``--keep-states``) answers through the router's ACL, and
+    the ship goes on from where it was: no step in the recorded positions larger than the restart's gap
+    allows (starting over from the scenario's initial state would jump 45 m)."""
+    import os
+
+    from shipsync.log.mcaplog import Recording
+
+    run_id = f"compose{os.getpid()}"
+    out = tmp_path / "rec"
+    env = {"SHIPSYNC_ROUTER": router.endpoint, "SHIPSYNC_RUN_ID": run_id, "SHIPSYNC_SCENARIO": "paper"}
+    penv = dict(os.environ, SHIPSYNC_ZENOH_CREDENTIALS_DIR=str(router.creds))
+    penv.pop("SHIPSYNC_PARENT_PID", None)
+    timing = ["--duration", "40", "--speed", "2"]
+    procs: dict[str, subprocess.Popen[str]] = {}
+
+    def start(name: str, extra: list[str]) -> subprocess.Popen[str]:
+        svc = _ours(_compose())[name]
+        argv = _compose_argv(svc, env)
+        if name == "logger":
+            argv = [a.replace(f"/data/{run_id}", str(out)) for a in argv]
+        elif name == "clock":
+            argv = [a if a != "logger,viewer" else "logger" for a in argv]  # no viewer in this test
+        p = subprocess.Popen([*argv, *extra], env=penv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, cwd=tmp_path)
+        procs[name if name not in procs else f"{name}-again"] = p
+        return p
+
+    try:
+        start("logger", [])
+        for name in ("plant-main", "sensor-main", "sensor-supply", "observer", "controller", "helm", "monitor"):
+            start(name, timing)
+        crashing = start("plant-supply", [*timing, "--crash-at", "12"])
+        start("clock", timing)
+        assert crashing.wait(timeout=90) != 0  # it killed itself at 12 s of sim time
+        crashing.communicate()
+        again = start("plant-supply", timing)  # compose's restart: the same command
+        for name, p in procs.items():
+            if name not in ("logger", "plant-supply"):
+                assert p.wait(timeout=90) == 0, f"{name}: {p.communicate()[1][-2000:]}"
+        _, err = again.communicate(timeout=30)
+        assert again.returncode == 0, err[-2000:]
+        assert "resumed at tick" in err, err[-2000:]
+        assert "no state keeper" not in err
+        procs["logger"].send_signal(signal.SIGTERM)
+        assert procs["logger"].wait(timeout=30) == 0
+        with Recording(out / "run.mcap") as rec:
+            states = [contract.decode("ShipState", m.data) for m in rec.messages(suffixes=("state/supply",))]
+            pos = [(st.stamp, st.eta[0], st.eta[1]) for st in states]
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.communicate()
+    assert pos and pos[-1][0] > 30.0
+    steps = [(t1 - t0, math.hypot(x1 - x0, y1 - y0)) for (t0, x0, y0), (t1, x1, y1) in itertools.pairwise(pos)]
+    worst = max(d for _, d in steps)
+    gap = max(dt for dt, _ in steps)  # the restart's: the states the plant did not put meanwhile
+    # at most a few m/s (the ship's speed, 2.5 m/s and its approach) over the gap: never the 45 m back to
+    # the initial state
+    assert worst <= 4.0 * gap + 1.0, (worst, gap)
+    assert gap > 0.5  # the crash did happen and cost states

@@ -91,8 +91,9 @@ class Clock:
     """
 
     def __init__(self, bus: BusOptions, opts: ClockOptions, stop: StopFlag,
-                 log: Callable[[str], None]) -> None:
+                 log: Callable[[str], None], *, keeper: Callable[[Any], Any] | None = None) -> None:
         self.bus, self.opts, self.stop, self.log = bus, opts, stop, log
+        self.keeper = keeper  # keeper(session) -> something with close(): served while the clock runs
         self.periods_ms = Samples()  # bounded: a day-long run keeps a systematic sample
         self.lock = threading.Lock()
         self.done = threading.Event()
@@ -211,6 +212,7 @@ class Clock:
     def run_lockstep(self) -> int:
         o = self.opts
         with session_scope(self.bus, who="shipsync-clock") as session:
+            kept = self.keeper(session) if self.keeper is not None else None
             self.reader = Reader(session, self.bus.run_id, (ACK.format(service="*"),), handler=self._on_ack)
             self.writer = Writer(session, self.bus.run_id, block=True)
             alive = AliveWatcher(session, self.bus.run_id, on_change=self._on_alive)
@@ -234,6 +236,8 @@ class Clock:
                 alive.close()
                 with self.lock:
                     self.writer.close()
+                if kept is not None:
+                    kept.close()
 
     def _ticks(self, alive: AliveWatcher, everyone: tuple[str, ...]) -> int:
         o = self.opts
@@ -282,6 +286,7 @@ class Clock:
         """Start master for a real-time run: wait for everyone, announce the epoch, stay until the end."""
         o = self.opts
         with session_scope(self.bus, who="shipsync-clock") as session:
+            kept = self.keeper(session) if self.keeper is not None else None
             writer = Writer(session, self.bus.run_id)
             alive = AliveWatcher(session, self.bus.run_id)
             token = declare_alive(session, self.bus.run_id, "clock")
@@ -298,6 +303,8 @@ class Clock:
                 token.undeclare()
                 alive.close()
                 writer.close()
+                if kept is not None:
+                    kept.close()
 
 
 def default_log(line: str) -> None:

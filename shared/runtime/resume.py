@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Any
 
-from shipsync.wire.contract import ShipState, decode, encode, root
+from shipsync.wire.contract import SHIPS, ShipState, decode, encode, root
 
 KEEP_TICKS = 64  # states kept per ship: a restart asks for one of the last few ticks
 RESUME_KEY = "resume/state/{ship}"
@@ -90,3 +90,29 @@ def fetch_state(session: Any, run_id: str, ship: str, before: int, dt: float, *,
         if waited >= timeout_s:
             return best
         time.sleep(0.05)
+
+
+class StateKeeper:
+    """The state keeper of a run that ``shipsync up`` does not launch (compose, services started by hand):
+    it hears the ships' states on the bus, as the launcher does, and serves them to restarted plants through
+    a :class:`StateCache`. The clock service runs one with ``--keep-states`` (docker-compose.yml does).
+
+    States are decoded and checked by ``validator`` (a rejected state is never served) on the network
+    thread: the cache locks what it shares."""
+
+    def __init__(self, session: Any, run_id: str, dt: float, validator: Any = None) -> None:
+        from shipsync.runtime.bus import Reader
+
+        self.cache = StateCache(session, run_id, dt)
+        self.reader = Reader(session, run_id, validator=validator, handler=self._on_state)
+        for ship in SHIPS:
+            self.reader.subscribe(f"state/{ship}")
+
+    def _on_state(self, suffix: str, sample: Any) -> None:
+        r = self.reader.decode(suffix, sample)
+        if r.msg is not None:
+            self.cache.add(r.msg)
+
+    def close(self) -> None:
+        self.reader.close()
+        self.cache.close()

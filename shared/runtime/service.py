@@ -753,16 +753,17 @@ class ServiceLoop:
     def _resume(self, k: int) -> None:
         """A plant joining at tick ``k``: go on from its ship's newest state before ``k``. Started by
         ``shipsync up`` (whose launcher keeps the states) and no state to be had, that is an error, never a
-        silent start from the scenario's initial state; started by hand or by compose (no state keeper) the
-        plant starts from the initial state, as it always did there, and says so."""
+        silent start from the scenario's initial state; started by hand or by compose (no launcher) the
+        plant asks the bus all the same (the clock keeps the states with ``--keep-states``, as compose runs it)
+        and, when nobody answers, starts from the initial state, as it always did there, and says so."""
         from shipsync.runtime.resume import fetch_state
 
         assert self.resume_ship is not None
-        if os.environ.get(ENV_PARENT) is None:
+        st = fetch_state(self.session, self.bus.run_id, self.resume_ship, k, self.dt)
+        if st is None and os.environ.get(ENV_PARENT) is None:
             self.log(f"{self.service}: joining the run at tick {k} with no state keeper on the bus: starting "
                      "from the scenario's initial state")
             return
-        st = fetch_state(self.session, self.bus.run_id, self.resume_ship, k, self.dt)
         if st is None:
             raise LockstepError(f"{self.service}: joining the run at tick {k}: no state of {self.resume_ship} "
                                 f"to resume from (is the run's launcher, shipsync up, on the bus?)")

@@ -1,7 +1,8 @@
 """``shipsync capability SCENARIO``: the station-keeping capability polar (:mod:`shipsync.campaign.capability`).
 
 For each direction every ``--step-deg`` relative to the main ship's heading over the evaluation window (its
-circular mean, or at ``--heading-at S``), the largest current speed at which the run meets ``--criterion``,
+circular mean, or at ``--heading-at S``), the largest current speed, wind speed or significant wave height
+(``--sweep current|wind|hs``, the others as the scenario has them) at which the run meets ``--criterion``,
 by bisection on a Dask cluster (local, or ``--scheduler``). ``--lost-thruster NAME``: the same with the
 supply ship's thrusters modelled, all working and with NAME lost, both on one polar. Writes
 ``OUT/capability.png`` (polar), ``OUT/capability.csv`` and ``OUT/capability.parquet``.
@@ -12,10 +13,14 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from shipsync.campaign.capability import SWEEPS
 from shipsync.config.scenario import THRUSTER_NAMES
-from shipsync.errors import UserError
+from shipsync.errors import ScenarioError, UserError
+
+if TYPE_CHECKING:
+    from shipsync.campaign.capability import Sweep
 
 DEFAULT_CRITERION = "max_error_xy_m < 5 and min_separation_m > 35"
 
@@ -24,8 +29,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="a shipped scenario's name or a TOML file")
     p.add_argument("--criterion", default=DEFAULT_CRITERION, help=f"station kept when (default: {DEFAULT_CRITERION})")
     p.add_argument("--step-deg", type=float, default=15.0, help="direction step (default 15°)")
-    p.add_argument("--max-speed", type=float, default=3.0, help="highest current speed tried, m/s (default 3)")
-    p.add_argument("--tol", type=float, default=0.05, help="bisection tolerance, m/s (default 0.05)")
+    p.add_argument("--sweep", choices=tuple(SWEEPS), default="current",
+                   help="what is swept, its direction key rotated: " + "; ".join(
+                       f"{s.name}: {s.key} ({s.dir_key}, where it {s.sense})" for s in SWEEPS.values())
+                   + " (default current)")
+    p.add_argument("--max", "--max-speed", dest="max_value", type=float, metavar="X",
+                   help="highest value tried, in the sweep's unit (default: " + ", ".join(
+                       f"{s.name} {s.max_value:g} {s.unit}" for s in SWEEPS.values()) + ")")
+    p.add_argument("--tol", type=float, help="bisection tolerance, in the sweep's unit (default: " + ", ".join(
+        f"{s.name} {s.tol:g} {s.unit}" for s in SWEEPS.values()) + ")")
     p.add_argument("--duration", type=float, help="simulated seconds of each run (default: the scenario's)")
     p.add_argument("--seed", type=int, help="the runs' seed (default: the scenario's)")
     p.add_argument("--heading-at", type=float, metavar="S", help="directions relative to the main ship's planned "
@@ -49,17 +61,24 @@ def run(args: argparse.Namespace) -> int:
     crit = parse_criterion("station", args.criterion, METRICS, file="--criterion", where="station")
     if not (0 < args.step_deg <= 360 and math.isfinite(args.step_deg)):
         raise UserError(f"--step-deg {args.step_deg}: must be in (0, 360]")
-    if not (args.max_speed > 0 and math.isfinite(args.max_speed)):
-        raise UserError(f"--max-speed {args.max_speed}: must be > 0")
-    if not (0 < args.tol < args.max_speed):
-        raise UserError(f"--tol {args.tol}: must be > 0 and < --max-speed")
+    sw = SWEEPS[args.sweep]
+    x_max = sw.max_value if args.max_value is None else args.max_value
+    tol = sw.tol if args.tol is None else args.tol
+    if not (x_max > 0 and math.isfinite(x_max)):
+        raise UserError(f"--max {x_max}: must be > 0")
+    try:
+        load_scenario(args.scenario, {sw.key: x_max})
+    except ScenarioError as exc:
+        raise UserError(f"--max {x_max:g}: {sw.key} {exc.reason}") from None
+    if not (0 < tol < x_max):
+        raise UserError(f"--tol {tol}: must be > 0 and < --max ({x_max:g} {sw.unit})")
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
     if args.seed is not None and args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be ≥ 0")
     if args.heading_at is not None and not (args.heading_at >= 0 and math.isfinite(args.heading_at)):
         raise UserError(f"--heading-at {args.heading_at}: must be a time ≥ 0 in seconds")
-    out = args.out or Path("runs") / f"capability-{sc.name}"
+    out = args.out or Path("runs") / (f"capability-{sc.name}" + ("" if sw.name == "current" else f"-{sw.name}"))
     out.mkdir(parents=True, exist_ok=True)
     if args.duration is not None:
         sc = sc.with_overrides(duration_s=args.duration)
@@ -77,22 +96,19 @@ def run(args: argparse.Namespace) -> int:
             def step(k: int, n: int, name: str = name) -> None:
                 print(f"{name}: bisection step {k}/{n}")
 
-            dirs = capability(client, scenario, crit, step_deg=args.step_deg, v_max=args.max_speed, tol=args.tol,
+            dirs = capability(client, scenario, crit, sweep=sw, step_deg=args.step_deg, x_max=x_max, tol=tol,
                               duration_s=args.duration, seed=args.seed, heading=heading,
                               on_step=None if args.quiet else step)
             results.append((label, dirs))
-    rows: dict[str, list[Any]] = {"case": [], "rel_dir_deg": [], "current_dir_deg": [], "capability_m_s": [],
-                                  "fails_at_m_s": [], "at_least": [], "runs": [], "heading_deg": []}
+    rows: dict[str, list[Any]] = {k: [] for k in ("case", "sweep", "key", "unit", "rel_dir_deg", "dir_key", "dir_deg",
+                                                   "capability", "fails_at", "at_least", "runs", "heading_deg")}
     for label, dirs in results:
         for d in dirs:
-            rows["case"].append(label or "scenario")
-            rows["rel_dir_deg"].append(d.rel_deg)
-            rows["current_dir_deg"].append(d.current_dir_deg)
-            rows["capability_m_s"].append(d.capability)
-            rows["fails_at_m_s"].append(None if d.capped else d.hi)
-            rows["at_least"].append(d.capped)
-            rows["runs"].append(d.runs)
-            rows["heading_deg"].append(heading.deg)
+            for k, v in (("case", label or "scenario"), ("sweep", sw.name), ("key", sw.key), ("unit", sw.unit),
+                         ("rel_dir_deg", d.rel_deg), ("dir_key", sw.dir_key), ("dir_deg", d.dir_deg),
+                         ("capability", d.capability), ("fails_at", None if d.capped else d.hi),
+                         ("at_least", d.capped), ("runs", d.runs), ("heading_deg", heading.deg)):
+                rows[k].append(v)
     import pyarrow as pa
     import pyarrow.csv as pcsv
     import pyarrow.parquet as pq
@@ -100,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     table = pa.table(rows)
     pq.write_table(table, out / "capability.parquet")
     pcsv.write_csv(table, out / "capability.csv")
-    _polar(results, sc.name, args.criterion, args.max_speed, heading, out / "capability.png")
+    _polar(results, sc.name, args.criterion, sw, x_max, heading, out / "capability.png")
     if not args.quiet:
         when = "its circular mean over the evaluation window" if heading.at_s is None else f"at {heading.at_s:g} s"
         print(f"relative to the main ship's planned heading {heading.deg:.1f}° ({when}); over the window it "
@@ -108,13 +124,13 @@ def run(args: argparse.Namespace) -> int:
         for label, dirs in results:
             for d in dirs:
                 print(f"{label + ': ' if label else ''}{d.rel_deg:6.1f}°  {'≥' if d.capped else ' '}"
-                      f"{d.capability:.3f} m/s")
+                      f"{d.capability:.3f} {sw.unit}")
         print(f"wrote {out}/capability.png, capability.csv, capability.parquet")
     return 0
 
 
-def _polar(results: list[tuple[str, list[Any]]], name: str, criterion: str, v_max: float, heading: Any,
-           path: Path) -> None:
+def _polar(results: list[tuple[str, list[Any]]], name: str, criterion: str, sw: Sweep, x_max: float,
+           heading: Any, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -131,10 +147,10 @@ def _polar(results: list[tuple[str, list[Any]]], name: str, criterion: str, v_ma
         ax.fill(th, r, alpha=0.15, color=color)
     if any(label for label, _ in results):
         ax.legend(loc="lower left", bbox_to_anchor=(-0.12, -0.12), fontsize=8)
-    ax.set_rlim(0, v_max)
+    ax.set_rlim(0, x_max)
     when = "mean over the evaluation window" if heading.at_s is None else f"at {heading.at_s:g} s"
-    ax.set_title(f"{name}: current speed [m/s] kept within\n{criterion}\n(direction it sets towards, relative to "
-                 f"the main ship's heading {heading.deg:.0f}°, {when})", fontsize=9)
+    ax.set_title(f"{name}: {sw.quantity} [{sw.unit}] kept within\n{criterion}\n(direction it {sw.sense}, relative "
+                 f"to the main ship's heading {heading.deg:.0f}°, {when})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scenarios": ("shipsync.services.scenarios", "list the scenarios shipped with shipsync"),
     "fmu": ("shipsync.services.fmu", "export nodes as FMI 2.0 FMUs and systems of them for OSP"),
     "campaign": ("shipsync.services.campaign", "run a campaign of many runs on a Dask cluster, report, rerun one"),
-    "capability": ("shipsync.services.capability", "station-keeping capability polar over current direction"),
+    "capability": ("shipsync.services.capability", "station-keeping capability polar (current, wind or Hs)"),
 }
 
 

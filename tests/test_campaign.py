@@ -341,14 +341,26 @@ def test_capability_tiny(tmp_path: Path, dask_cluster: tuple[str, list[subproces
     t = pq.read_table(out / "capability.parquet").to_pydict()
     assert t["rel_dir_deg"] == [0.0, 90.0, 180.0, 270.0] and t["case"] == ["scenario"] * 4
     # relative to the main ship's heading over the judged window (5–20 s: 0°, its turn starts at 20 s)
-    assert t["heading_deg"] == [0.0] * 4 and t["current_dir_deg"] == t["rel_dir_deg"]
-    assert all(0.0 <= v <= 2.0 for v in t["capability_m_s"])
+    assert t["heading_deg"] == [0.0] * 4 and t["dir_deg"] == t["rel_dir_deg"]
+    assert t["sweep"] == ["current"] * 4 and t["dir_key"] == ["environment.current_dir_deg"] * 4
+    assert all(0.0 <= v <= 2.0 for v in t["capability"]) and t["unit"] == ["m/s"] * 4
     assert any(not a for a in t["at_least"])  # somewhere the current wins before 2 m/s
     assert (out / "capability.png").read_bytes()[:4] == b"\x89PNG"
-    assert (out / "capability.csv").read_text().startswith('"case","rel_dir_deg"')
+    assert (out / "capability.csv").read_text().startswith('"case","sweep","key"')
     assert _cli(*args[:-3], "--out", str(tmp_path / "cap2"), "--quiet").returncode == 0
     assert pq.read_table(tmp_path / "cap2" / "capability.parquet").to_pydict() == t  # same call, same polar
-    assert _cli("capability", "faults", "--criterion", "max_error_xy_m <", "--out", str(out)).returncode == 2
+    # the wave height swept instead, the waves' direction (where they come from) rotated
+    r = _cli("capability", "faults", "--sweep", "hs", "--step-deg", "180", "--duration", "20", "--max", "20",
+             "--tol", "5", "--scheduler", addr, "--out", str(tmp_path / "hs"))
+    assert r.returncode == 0 and "0.0°" in r.stdout and " m\n" in r.stdout, r.stdout + r.stderr
+    t = pq.read_table(tmp_path / "hs" / "capability.parquet").to_pydict()
+    assert t["sweep"] == ["hs"] * 2 and t["key"] == ["waves.hs_m"] * 2 and t["dir_key"] == ["waves.direction_deg"] * 2
+    assert t["dir_deg"] == [0.0, 180.0] and all(0.0 < v <= 20.0 for v in t["capability"]) and t["unit"] == ["m"] * 2
+    for bad in (("--criterion", "max_error_xy_m <"), ("--sweep", "hs", "--max", "30"),
+                ("--sweep", "wind", "--max", "10", "--tol", "10")):
+        r = _cli("capability", "faults", *bad, "--out", str(out))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (bad, r.stderr)
+    assert _cli("capability", "faults", "--sweep", "sun", "--out", str(out)).returncode == 2  # argparse's usage
 
 
 @pytest.mark.slow
@@ -367,7 +379,7 @@ def test_capability_with_a_lost_thruster(tmp_path: Path,
     assert "all thrusters:" in r.stdout and "bow1 lost:" in r.stdout
     t = pq.read_table(out / "capability.parquet").to_pydict()
     assert t["case"] == ["all thrusters"] * 2 + ["bow1 lost"] * 2 and t["rel_dir_deg"] == [0.0, 180.0] * 2
-    assert all(0.0 <= v <= 2.0 for v in t["capability_m_s"]) and all(n >= 1 for n in t["runs"])
+    assert all(0.0 <= v <= 2.0 for v in t["capability"]) and all(n >= 1 for n in t["runs"])
     assert (out / "capability.png").read_bytes()[:4] == b"\x89PNG"
     intact, lost = out / "faults-thrusters.toml", out / "faults-thrusters-bow1-lost.toml"
     a, b = load_scenario(intact).thrusters, load_scenario(lost).thrusters

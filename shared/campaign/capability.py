@@ -1,17 +1,20 @@
-"""Station-keeping capability: per environment direction, the largest current speed at which the supply
-ship still keeps station (a criterion on the run's metrics), found by bisection, like a DP capability plot.
+"""Station-keeping capability: per environment direction, the largest current speed, wind speed or
+significant wave height (whichever is swept, the others as the scenario has them) at which the supply ship
+still keeps station (a criterion on the run's metrics), found by bisection, like a DP capability plot.
 
 Directions are every ``step_deg`` relative to the main ship's heading *at the time the station keeping is
 judged* (:func:`reference_heading`): the circular mean of its planned heading over the evaluation window
-(``[evaluation] start_s`` to the end), or its planned heading at ``heading_at`` seconds. The current stays
-earth-fixed over the run, as at sea, and sets towards ``heading + direction``
-(``environment.current_dir_deg``), so each run is a plain ``shipsync sim`` of the scenario with two
-``--set`` overrides. A main ship that turns inside the window sees the current's relative direction
-change by the turn; :func:`reference_heading` reports that spread beside the polar.
+(``[evaluation] start_s`` to the end), or its planned heading at ``heading_at`` seconds. The swept
+quantity stays earth-fixed over the run, as at sea, and its direction key is ``heading + direction``
+(:data:`SWEEPS`: the current's ``environment.current_dir_deg``, where it sets towards; the wind's
+``wind.direction_deg`` and the waves' ``waves.direction_deg``, where they come from, as the scenario file
+has them), so each run is a plain ``shipsync sim`` of the scenario with two ``--set`` overrides. A main
+ship that turns inside the window sees the relative direction change by the turn; :func:`reference_heading`
+reports that spread beside the polar.
 
 Each bisection step is one batch of runs on the cluster, one per direction still open; the runs use the
-scenario's seed, so the same call gives the same polar. It assumes that what fails at one speed fails at
-every higher one.
+scenario's seed (the same wave and gust realisation, scaled), so the same call gives the same polar. It
+assumes that what fails at one value fails at every higher one.
 
 :func:`thruster_cases` writes the scenario variants for "with one thruster lost": ``[thrusters]`` enabled,
 all working, and the same with a thruster ``lost`` from the start.
@@ -31,8 +34,28 @@ from shipsync.campaign.spec import RunSpec
 from shipsync.config.scenario import THRUSTER_NAMES, Scenario, load_scenario, scenario_path
 from shipsync.nodes.builtin import reference_for
 
-SPEED_KEY = "environment.current_speed"
-DIR_KEY = "environment.current_dir_deg"
+
+@dataclass(frozen=True)
+class Sweep:
+    """What the capability sweeps: the scenario key of a magnitude and the key of its direction (degrees,
+    earth frame, in that key's own sense), with the default range and bisection tolerance."""
+
+    name: str
+    key: str
+    dir_key: str
+    quantity: str     # in words, for the plot
+    unit: str
+    sense: str        # what the direction key says: "sets towards" or "comes from"
+    max_value: float  # default highest value tried
+    tol: float        # default bisection tolerance, in ``unit``
+
+
+SWEEPS: dict[str, Sweep] = {s.name: s for s in (
+    Sweep("current", "environment.current_speed", "environment.current_dir_deg", "current speed", "m/s",
+          "sets towards", 3.0, 0.05),
+    Sweep("wind", "wind.speed_m_s", "wind.direction_deg", "wind speed", "m/s", "comes from", 40.0, 0.5),
+    Sweep("hs", "waves.hs_m", "waves.direction_deg", "significant wave height", "m", "comes from", 10.0, 0.1),
+)}
 
 
 @dataclass(frozen=True)
@@ -87,10 +110,10 @@ def thruster_cases(scenario: str, lost: str, folder: Path) -> list[tuple[str, st
 @dataclass
 class Direction:
     rel_deg: float            # relative to the main ship's heading
-    current_dir_deg: float    # as the scenario key (earth frame)
-    lo: float                 # largest speed known to pass
-    hi: float                 # smallest speed known to fail (v_max + when none failed)
-    capped: bool = False      # passed at v_max: the capability is at least that
+    dir_deg: float            # as the sweep's direction key (earth frame)
+    lo: float                 # largest value known to pass
+    hi: float                 # smallest value known to fail (x_max when none failed)
+    capped: bool = False      # passed at x_max: the capability is at least that
     runs: int = 0
 
     @property
@@ -98,37 +121,43 @@ class Direction:
         return self.lo
 
 
-def capability(client: Any, scenario: str, criterion: Criterion, *, step_deg: float = 15.0, v_max: float = 3.0,
-               tol: float = 0.05, duration_s: float | None = None, seed: int | None = None,
-               heading: Heading | None = None,
+def capability(client: Any, scenario: str, criterion: Criterion, *, sweep: Sweep | str = "current",
+               step_deg: float = 15.0, x_max: float | None = None, tol: float | None = None,
+               duration_s: float | None = None, seed: int | None = None, heading: Heading | None = None,
                on_step: Callable[[int, int], None] | None = None) -> list[Direction]:
-    """The capability polar of ``scenario`` (a shipped name or a file), bisected to ``tol`` m/s, relative to
-    ``heading`` (default: :func:`reference_heading` of the scenario with ``duration_s``)."""
+    """The capability polar of ``scenario`` (a shipped name or a file) for ``sweep`` (:data:`SWEEPS`:
+    ``current``, ``wind`` or ``hs``), bisected between 0 and ``x_max`` to ``tol`` (defaults: the sweep's),
+    relative to ``heading`` (default: :func:`reference_heading` of the scenario with ``duration_s``). Raises
+    :class:`~shipsync.errors.ScenarioError` when ``x_max`` is beyond what the scenario key allows."""
+    sw = SWEEPS[sweep] if isinstance(sweep, str) else sweep
+    x_max = sw.max_value if x_max is None else x_max
+    tol = sw.tol if tol is None else tol
+    load_scenario(scenario, {sw.key: float(x_max), sw.dir_key: 0.0})  # x_max allowed, or one line now
     sc = load_scenario(scenario)
     if duration_s is not None:
         sc = sc.with_overrides(duration_s=duration_s)
     heading_deg = (heading or reference_heading(sc)).deg
     seed = sc.seed if seed is None else seed
     n = max(1, round(360.0 / step_deg))
-    dirs = [Direction(i * step_deg, (heading_deg + i * step_deg) % 360.0, 0.0, v_max) for i in range(n)]
+    dirs = [Direction(i * step_deg, (heading_deg + i * step_deg) % 360.0, 0.0, x_max) for i in range(n)]
     counter = [0]
 
     def batch(points: Sequence[tuple[Direction, float]]) -> list[bool]:
         specs = []
         for d, v in points:
             counter[0] += 1
-            ov = ((SPEED_KEY, float(v)), (DIR_KEY, d.current_dir_deg))
+            ov = ((sw.key, float(v)), (sw.dir_key, d.dir_deg))
             specs.append(RunSpec(f"c{counter[0]:06d}", scenario, seed, duration_s, ov, (), ov))
             d.runs += 1
         futs = client.map(execute_run, specs, criteria=[criterion], pure=False,
                           key=[f"capability-{s.run_id}-{id(dirs):x}" for s in specs])
         return [bool(r["pass"]) for r in client.gather(futs)]
 
-    steps = 1 + max(0, math.ceil(math.log2(v_max / tol))) if tol > 0 else 1
-    # first batch: does it hold at v_max (then the capability is at least v_max)?
-    for d, ok in zip(dirs, batch([(d, v_max) for d in dirs]), strict=True):
+    steps = 1 + max(0, math.ceil(math.log2(x_max / tol))) if tol > 0 else 1
+    # first batch: does it hold at x_max (then the capability is at least x_max)?
+    for d, ok in zip(dirs, batch([(d, x_max) for d in dirs]), strict=True):
         if ok:
-            d.lo, d.capped = v_max, True
+            d.lo, d.capped = x_max, True
     if on_step is not None:
         on_step(1, steps)
     step = 1

@@ -23,6 +23,7 @@ all working, and the same with a thruster ``lost`` from the start.
 from __future__ import annotations
 
 import math
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,6 +142,7 @@ def capability(client: Any, scenario: str, criterion: Criterion, *, sweep: Sweep
     n = max(1, round(360.0 / step_deg))
     dirs = [Direction(i * step_deg, (heading_deg + i * step_deg) % 360.0, 0.0, x_max) for i in range(n)]
     counter = [0]
+    call = uuid.uuid4().hex  # the task keys of this call alone: id() of a list may recur, keys live on
 
     def batch(points: Sequence[tuple[Direction, float]]) -> list[bool]:
         specs = []
@@ -150,7 +152,7 @@ def capability(client: Any, scenario: str, criterion: Criterion, *, sweep: Sweep
             specs.append(RunSpec(f"c{counter[0]:06d}", scenario, seed, duration_s, ov, (), ov))
             d.runs += 1
         futs = client.map(execute_run, specs, criteria=[criterion], pure=False,
-                          key=[f"capability-{s.run_id}-{id(dirs):x}" for s in specs])
+                          key=[f"capability-{s.run_id}-{call}" for s in specs])
         return [bool(r["pass"]) for r in client.gather(futs)]
 
     steps = 1 + max(0, math.ceil(math.log2(x_max / tol))) if tol > 0 else 1

@@ -781,7 +781,8 @@ def run_batch(scs: Sequence[Scenario], *, keep_states: bool = False, digest: boo
         stt = sum((ti - tm) ** 2 for ti in ts)
 
         def line(j: int) -> tuple[V3, V3]:
-            pos, vel = [z3, z3, z3], [z3, z3, z3]
+            pos: list[Any] = [z3, z3, z3]
+            vel: list[Any] = [z3, z3, z3]
             for d in range(3):
                 ys: list[Any] = [f[j][d] for f in fx]  # type: ignore[index]
                 if d == 2:

@@ -26,8 +26,10 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(VENV)/bin/pytest -q -m "not slow"
 
+# BASELINE=REF: that commit's `shipsync sim` runs interleaved with this build's (side by side in one run)
+BASELINE ?= HEAD~1
 bench: $(STAMP)
-	$(PY) -m benchmarks.run --out docs/BENCHMARKS.md
+	$(PY) -m benchmarks.run --out docs/BENCHMARKS.md --baseline $(BASELINE)
 
 # ruff; the layers and the absence of cycles (import-linter) and mypy, both on the package as it installs
 # (the editable install maps folders through an import hook that neither tool follows)

@@ -19,7 +19,7 @@ from shipsync.config.scenario import load_scenario
 from shipsync.engine.sim import run_faulted
 from shipsync.nodes.builtin import PlantNode
 from shipsync.ship.plant import saturate
-from shipsync.wire.contract import ShipState
+from shipsync.wire.contract import ModeKind, ShipState
 
 REPO = Path(__file__).resolve().parents[1]
 FAULTS = REPO / "shared" / "scenarios" / "faults.toml"
@@ -195,3 +195,27 @@ def test_a_killed_viewer_bridge_is_restarted_and_continues_in_run_1_rrd(tmp_path
     for seg in (first, second):  # every tick within a segment (the helm commands every tick)
         assert all(math.isclose(b - a, 0.1, abs_tol=1e-6) for a, b in pairwise(seg)), seg
     assert 0.0 < second[0] - first[-1] < 10.0  # the downtime: kill, restart, the bridge's start-up (Rerun import)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_restarted_sensor_isolates_the_drifting_reference_again_at_once() -> None:
+    """A sensor restart empties its vote (a new process), so a reference isolated before it is a candidate
+    again: on ``reference-drift`` (dgnss2 drifting at 0.5 m/s from 300 s, isolated at once) a sensor
+    restarted 100 s later, dgnss2 then 50 m off, isolates it again within a second and the estimate, the
+    synchronization error and the separation are those of the run without the restart."""
+    from shipsync.config.scenario import shipped_scenarios
+
+    sc = load_scenario(shipped_scenarios()["reference-drift"]).with_overrides(duration_s=420.0)
+    clean = run_faulted(sc, [], keep_series=True)
+    restarted = run_faulted(sc, [], restarts={"sensor-supply": 400.0}, keep_series=True)
+
+    def isolated(run):  # type: ignore[no-untyped-def]
+        return {n: t for n, status, t, _ in run.votes["sensor-supply"] if status == "isolated"}
+
+    assert set(isolated(clean)) == set(isolated(restarted)) == {"dgnss2"}
+    assert 400.0 <= isolated(restarted)["dgnss2"] <= 401.0  # the restarted vote's own isolation
+    for run in (clean, restarted):
+        assert all(m == ModeKind.SYNCHRONIZED for _, m, _ in run.modes)
+    for key in ("max_error_xy_m", "min_separation_m"):
+        assert restarted.metrics[key] == pytest.approx(clean.metrics[key], abs=0.05), key

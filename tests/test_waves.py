@@ -13,6 +13,7 @@ from scipy import integrate, special
 from shipsync.ship.hull import PAPER_HULL
 from shipsync.ship.waves import (
     DriftCoefficients,
+    Phases,
     WaveField,
     WaveLoads,
     bessel_i1,
@@ -151,6 +152,55 @@ def test_newman_form_equals_the_double_sum() -> None:
     for t in (0.0, 13.0, 400.0):
         np.testing.assert_allclose(loads.drift(t, 5.0, 3.0, 0.4), loads.drift_np(t, 5.0, 3.0, 0.4),
                                    rtol=1e-9, atol=1e-6)
+
+
+# the tick kernels against their loops: reordering an n-term sum moves it by at most ~n ε Σ|terms| (and
+# numpy's cosine may differ from libm's by an ulp), so the bound is relative to the sum of the terms'
+# magnitudes: 1e-12 of it (n ≤ 200 here: n ε ≈ 4e-14). The phases themselves are the loops' to the bit.
+KERNEL_REL = 1e-12
+POINTS = [(0.0, 0.0, 0.0, 0.0), (13.7, 5.0, 3.0, 0.4), (400.0, -120.0, 60.0, 2.9), (899.9, 2250.0, 45.0, -0.05),
+          (3600.0, 9000.0, -300.0, -2.0)]
+
+
+@pytest.mark.parametrize(("n", "spreading"), [(50, 2.0), (1, 0.0), (200, 4.0)])
+def test_tick_kernels_equal_the_loops(n: int, spreading: float) -> None:
+    """``eta_wf``/``drift`` (numpy) against ``eta_wf_ref``/``drift_ref`` (the per-component loops), to
+    ``KERNEL_REL`` of Σ|terms| per DOF, over times up to an hour and positions kilometres away."""
+    loads = WaveLoads(WaveField(2.5, 8.0, 3.3, 0.35, spreading, n, seed=7), drift=DC)
+    worst = 0.0
+    for t, x, y, psi in POINTS:
+        e, e_ref = loads.eta_wf(t, x, y, psi), loads.eta_wf_ref(t, x, y, psi)
+        f, f_ref = loads.drift(t, x, y, psi), loads.drift_ref(t, x, y, psi)
+        r = np.array(loads._rao)
+        d = np.array(loads._drift)
+        a = np.abs(np.array(loads.field.amp)).sum()
+        scale_e = (np.abs(r[:, :2]).sum(), np.abs(r[:, :2]).sum(), np.abs(r[:, 2]).sum())
+        scale_f = tuple(a * np.abs(d[:, j]).sum() for j in range(3))
+        for j in range(3):
+            assert abs(e[j] - e_ref[j]) <= KERNEL_REL * scale_e[j], (t, j, e[j], e_ref[j])
+            assert abs(f[j] - f_ref[j]) <= KERNEL_REL * scale_f[j], (t, j, f[j], f_ref[j])
+            worst = max(worst, abs(e[j] - e_ref[j]) / scale_e[j], abs(f[j] - f_ref[j]) / scale_f[j])
+    assert worst < KERNEL_REL
+    print(f"n={n}: worst |kernel − loop| / Σ|terms| = {worst:.1e}")
+
+
+def test_phases_are_the_loops_and_the_memo_gives_the_same_bits() -> None:
+    """θ_i from the array form equal ``WaveField.phases`` to the bit; a shared :class:`Phases` (hit) and a
+    fresh one (miss) give the same loads to the bit, and a foreign field is refused."""
+    f = WaveField(2.5, 8.0, 3.3, 0.35, 2.0, 50, seed=7)
+    ph = Phases(f)
+    for t, x, y, _ in POINTS:
+        th = ph._w * t - ph._kx * x - ph._ky * y + ph._ph
+        assert th.tolist() == f.phases(t, x, y)
+    shared_a, shared_b = WaveLoads(f, drift=DC, phases=ph), WaveLoads(f, drift=DC, phases=ph)
+    for t, x, y, psi in POINTS:
+        e = shared_a.eta_wf(t, x, y, psi)       # a miss, remembered
+        d = shared_b.drift(t, x, y, psi)        # a hit
+        fresh = WaveLoads(f, drift=DC)
+        assert e == fresh.eta_wf(t, x, y, psi) and d == fresh.drift(t, x, y, psi)
+    assert len(ph._recent) == ph.keep
+    with pytest.raises(ValueError, match="another wave field"):
+        WaveLoads(WaveField(2.5, 8.0, 3.3, 0.35, 2.0, 50, seed=8), phases=ph)
 
 
 @pytest.mark.slow

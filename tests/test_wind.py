@@ -110,3 +110,15 @@ def test_gust_realisation_variance_and_determinism() -> None:
     assert [w.speed(t) for t in range(20)] == [Wind(U0, 0.5, n=200, seed=4).speed(t) for t in range(20)]
     assert [w.speed(t) for t in range(20)] != [Wind(U0, 0.5, n=200, seed=5).speed(t) for t in range(20)]
     np.testing.assert_allclose(w.speed_np(np.arange(20.0)), [w.speed(t) for t in range(20)], rtol=1e-12)
+
+
+def test_gust_kernel_equals_the_loop_and_remembers_one_time() -> None:
+    """``speed`` (numpy dot) against ``speed_ref`` (the loop), to 1e-12 of U0 + Σ|A_i| (a reordered sum; see
+    tests/test_waves.py), up to an hour; asking twice at one time (both ships' plants) gives the same bits,
+    as does a fresh realisation."""
+    w = Wind(15.0, 0.5, n=50, seed=4)
+    scale = w.U0 + sum(abs(a) for a in w.amp)
+    for t in [0.0, 0.1, 13.7, 899.9, 3600.0, *np.linspace(0.0, 600.0, 101)]:
+        v = w.speed(t)
+        assert abs(v - w.speed_ref(t)) <= 1e-12 * scale
+        assert w.speed(t) == v == Wind(15.0, 0.5, n=50, seed=4).speed(t)

@@ -8,10 +8,17 @@ distributed run sees the sea a one-process run sees. The waves are seeded from t
 both ships are in the same sea and the same wind.
 
 Directions in the scenario are where waves and wind come *from*; the models take where they go *to*.
+
+Within one process the nodes share the realisations (:func:`_wave_field`, :func:`_gusts`: immutable once
+built, with memos of the last points evaluated, so the sensor's wave motion and the next tick's drift at
+the same state take the cosines once, and the two ships' gusts at one time are summed once); each node
+keeps its own :class:`WaveLoads` (its heading's rows). A memo returns the bits a fresh evaluation would,
+so a distributed run, where no node shares, takes the same trajectory.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 
@@ -20,7 +27,7 @@ from shipsync.ship.interaction import Interaction, InteractionParams
 from shipsync.ship.references import PositionReference, RangeBearingReference, RefFault, Vote, Voter
 from shipsync.ship.thrusters import Fault, ThrusterSet, paper_thrusters
 from shipsync.ship.vessel import Vec3
-from shipsync.ship.waves import WaveField, WaveLoads
+from shipsync.ship.waves import DriftCoefficients, Phases, WaveField, WaveLoads
 from shipsync.ship.wind import Wind, relative_wind, wind_load
 from shipsync.wire.contract import RefStatus, RefStatusKind, ThrusterStatus
 
@@ -35,9 +42,21 @@ def wave_loads(sc: Scenario) -> WaveLoads | None:
     w = sc.waves
     if w.hs_m <= 0.0:
         return None
-    field = WaveField(w.hs_m, w.tp_s, w.gamma, w.direction + math.pi, w.spreading, w.components,
-                      sea_seed(sc.seed + w.seed_offset, "waves"))
-    return WaveLoads(field)
+    phases = _wave_field(w.hs_m, w.tp_s, w.gamma, w.direction + math.pi, w.spreading, w.components,
+                         sea_seed(sc.seed + w.seed_offset, "waves"))
+    return WaveLoads(phases.field, drift=_drift_coefficients(), phases=phases)
+
+
+@functools.lru_cache(maxsize=4)
+def _wave_field(Hs: float, Tp: float, gamma: float, direction: float, spreading: float, n: int,
+                seed: int) -> Phases:
+    """One realisation (and its phase memo) per process and set of parameters, shared by the nodes."""
+    return Phases(WaveField(Hs, Tp, gamma, direction, spreading, n, seed))
+
+
+@functools.lru_cache(maxsize=1)
+def _drift_coefficients() -> DriftCoefficients:
+    return DriftCoefficients()
 
 
 class SteadyWind:
@@ -57,7 +76,13 @@ def wind_for(sc: Scenario) -> Wind | SteadyWind | None:
         return None
     if not w.gusts:
         return SteadyWind(w.speed_m_s, w.direction + math.pi)
-    return Wind(w.speed_m_s, w.direction + math.pi, n=w.gust_components, seed=sea_seed(sc.seed, "wind"))
+    return _gusts(w.speed_m_s, w.direction + math.pi, w.gust_components, sea_seed(sc.seed, "wind"))
+
+
+@functools.lru_cache(maxsize=4)
+def _gusts(U0: float, direction: float, n: int, seed: int) -> Wind:
+    """One gusting wind per process and set of parameters, shared by the plants (no per-ship state)."""
+    return Wind(U0, direction, n=n, seed=seed)
 
 
 def interaction_for(sc: Scenario) -> Interaction | None:

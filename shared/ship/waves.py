@@ -28,8 +28,11 @@ Directions are NED: ``direction`` is where the waves travel **to** (rad from nor
 drift force pushes the ship along it. Relative to a ship with heading ψ the wave angle is
 :math:`\\beta = \\beta_e - \\psi` (0: following sea, π: head sea, π/2: waves from port to starboard).
 
-Everything here is standard library only (construction included): a service builds and evaluates
-these without numpy. The ``*_np`` functions are numpy reference forms for tests.
+Construction is standard library only. The per-tick sums of :class:`WaveLoads` (η_wf and the drift) are
+evaluated by numpy kernels over the component arrays (numpy is imported when a :class:`WaveLoads` is built,
+so a scenario without waves never loads it); the per-component loops they replace stay beside them as the
+reference (``*_ref``), and ``tests/test_waves.py`` holds the two equal to round-off. The ``*_np``
+functions are numpy reference forms for tests.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from __future__ import annotations
 import math
 import random
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from shipsync.ship.hull import PAPER_HULL, Hull
 
@@ -372,6 +375,40 @@ class WaveField:
         return [w * t - kx * x - ky * y + p for _, w, kx, ky, p in self._comp]
 
 
+class Phases:
+    """The cosines and sines of a :class:`WaveField`'s component phases at a point, as numpy arrays, for the
+    tick kernels of :class:`WaveLoads`.
+
+    :math:`\\theta_i = \\omega_i t - k_{x,i} x - k_{y,i} y + \\varphi_i` is formed element by element in the
+    order :meth:`WaveField.phases` and the reference loops use, so the phases are those loops' to the bit.
+    The last ``keep`` points are remembered: the sensor's wave motion at tick k and the plant's drift at
+    tick k + 1 are evaluated at the same (t, x, y) (the state of tick k), and one :class:`Phases` shared by
+    the nodes of a process serves both (a memo of a pure function: the same bits whether it hits or not)."""
+
+    def __init__(self, field: WaveField, *, keep: int = 4) -> None:
+        import numpy  # the tick kernels; only a sea with waves loads it (see the module docstring)
+
+        self.field, self.keep = field, keep
+        self._np: Any = numpy
+        self._w, self._kx, self._ky, self._ph = (numpy.array(v, dtype=float) for v in
+                                                 (field.omega, field._kx, field._ky, field.phase))
+        # the last points, oldest first: a tuple replaced whole (safe should nodes run in threads)
+        self._recent: tuple[tuple[tuple[float, float, float], tuple[np.ndarray, np.ndarray]], ...] = ()
+
+    def cos_sin(self, t: float, x: float, y: float) -> tuple[np.ndarray, np.ndarray]:
+        """(cos θ, sin θ) at sim time t [s] and NED position (x, y) [m]; treat the arrays as read-only."""
+        key = (t, x, y)
+        recent = self._recent
+        for k, hit in recent:
+            if k == key:
+                return hit
+        th = self._w * t - self._kx * x - self._ky * y + self._ph
+        np_ = self._np
+        out = (np_.cos(th), np_.sin(th))
+        self._recent = (*recent[1 - self.keep:], (key, out)) if self.keep > 1 else ((key, out),)
+        return out
+
+
 class WaveLoads:
     """What a :class:`WaveField` does to one ship: first-order wave-frequency motion η_wf and the
     second-order drift loads (mean and slowly varying, Newman's approximation).
@@ -414,10 +451,22 @@ class WaveLoads:
 
     The per-component RAO amplitudes and drift coefficients depend on the heading; they are recomputed
     only when ψ moved more than ``heading_tol`` (rad) since the last time (station keeping: rarely).
+
+    **Kernels.** :meth:`eta_wf` and :meth:`drift` (the tick path) take cos θ_i and sin θ_i as numpy arrays
+    from :class:`Phases` (the loops' phases to the bit; ``phases`` may be one shared with other nodes), and
+    the sums as matrix–vector products with the per-heading rows cached by :meth:`_update`:
+    ``[r_1; r_2] @ sin θ`` and ``r_6 @ cos θ`` for η_wf, ``[A; A D_x; A D_y; A D_N] @ cos θ`` and ``@ sin θ``
+    for the drift (its eight sums). :meth:`eta_wf_ref` and :meth:`drift_ref` are the
+    per-component loops, the reference; the two differ only in the summation order and in numpy's against
+    libm's cosine (an n-term sum reordered moves by at most ~n ε Σ|terms|).
     """
 
     def __init__(self, field: WaveField, hull: Hull = PAPER_HULL, *, drift: DriftCoefficients | None = None,
-                 heading_tol: float = math.radians(1.0)) -> None:
+                 heading_tol: float = math.radians(1.0), phases: Phases | None = None) -> None:
+        if phases is not None and phases.field is not field:
+            raise ValueError("phases belong to another wave field")
+        self.phases = phases if phases is not None else Phases(field)
+        numpy = self.phases._np
         self.field, self.hull = field, hull
         self.coef = drift if drift is not None else DriftCoefficients(hull)
         self.heading_tol = heading_tol
@@ -426,6 +475,11 @@ class WaveLoads:
         self._drift: tuple[tuple[float, float, float], ...] = ()
         self._rao_comp: tuple[tuple[float, ...], ...] = ()
         self._drift_comp: tuple[tuple[float, ...], ...] = ()
+        # the kernels' rows for the heading (set by _update)
+        self._np: Any = numpy
+        self._rao12: np.ndarray = numpy.zeros((2, field.n))
+        self._rao6: np.ndarray = numpy.zeros(field.n)
+        self._drift_rows: np.ndarray = numpy.zeros((4, field.n))
 
     def _update(self, psi: float) -> None:
         if self._psi is not None and abs(psi - self._psi) <= self.heading_tol:
@@ -449,9 +503,32 @@ class WaveLoads:
         # per component, what the per-tick sums need, in one flat tuple (the hot loops below)
         self._rao_comp = tuple((w, kx, ky, ph, *r) for (_a, w, kx, ky, ph), r in zip(f._comp, rao, strict=True))
         self._drift_comp = tuple((a, w, kx, ky, ph, *d) for (a, w, kx, ky, ph), d in zip(f._comp, drift, strict=True))
+        np_ = self._np
+        self._rao12 = np_.array([[r[0] for r in rao], [r[1] for r in rao]])
+        self._rao6 = np_.array([r[2] for r in rao])
+        self._drift_rows = np_.array([f.amp, *([d[j] for d in drift] for j in range(3))])
 
     def eta_wf(self, t: float, x: float, y: float, psi: float) -> Vec3:
-        """First-order wave-frequency motion [m, m, rad] in NED at the ship's low-frequency pose."""
+        """First-order wave-frequency motion [m, m, rad] in NED at the ship's low-frequency pose (the numpy
+        kernel of :meth:`eta_wf_ref`)."""
+        self._update(psi)
+        ct, st = self.phases.cos_sin(t, x, y)
+        s1, s2 = (self._rao12 @ st).tolist()
+        s6 = float(self._rao6 @ ct)
+        c, s = math.cos(psi), math.sin(psi)
+        return (c * s1 - s * s2, s * s1 + c * s2, s6)
+
+    def drift(self, t: float, x: float, y: float, psi: float) -> Vec3:
+        """Mean + slowly varying drift load (X, Y, N) [N, N, N·m] in the body frame (Newman; the numpy kernel
+        of :meth:`drift_ref`)."""
+        self._update(psi)
+        ct, st = self.phases.cos_sin(t, x, y)
+        qc, c0, c1, c2 = (self._drift_rows @ ct).tolist()
+        qs, s0, s1, s2 = (self._drift_rows @ st).tolist()
+        return (c0 * qc + s0 * qs, c1 * qc + s1 * qs, c2 * qc + s2 * qs)
+
+    def eta_wf_ref(self, t: float, x: float, y: float, psi: float) -> Vec3:
+        """:meth:`eta_wf` as the per-component loop (the reference)."""
         self._update(psi)
         s1 = s2 = s6 = 0.0
         sin, cos = math.sin, math.cos
@@ -464,8 +541,8 @@ class WaveLoads:
         c, s = cos(psi), sin(psi)
         return (c * s1 - s * s2, s * s1 + c * s2, s6)
 
-    def drift(self, t: float, x: float, y: float, psi: float) -> Vec3:
-        """Mean + slowly varying drift load (X, Y, N) [N, N, N·m] in the body frame (Newman)."""
+    def drift_ref(self, t: float, x: float, y: float, psi: float) -> Vec3:
+        """:meth:`drift` as the per-component loop (the reference)."""
         self._update(psi)
         qc = qs = c0 = c1 = c2 = s0 = s1 = s2 = 0.0
         sin, cos = math.sin, math.cos

@@ -46,7 +46,9 @@ fluctuation at height z of a 1-hour mean U_0 [m/s] at 10 m has the one-sided spe
 numerator and the factor on f. The realisation is a sum of harmonics on log-spaced bins over
 [f_lo, f_hi] (ISO's range of validity 1/600 … 0.5 Hz by default), :math:`A_i = \\sqrt{2S(f_i)\\Delta f_i}`.
 
-Standard library only.
+Construction is standard library only; :meth:`Wind.speed` (per tick) is a numpy kernel over the component
+arrays (numpy is imported when a gusting :class:`Wind` is built), beside the loop :meth:`Wind.speed_ref` it
+replaces, held equal to round-off in ``tests/test_wind.py``.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import numpy as np
@@ -156,6 +158,11 @@ class Wind:
         self.freq, self.amp = tuple(freq), tuple(amp)
         self.phase = tuple(rng.uniform(0.0, 2.0 * math.pi) for _ in range(n))
         self._comp = tuple(zip(self.amp, tuple(2.0 * math.pi * f for f in freq), self.phase, strict=True))
+        import numpy  # the tick kernel; only gusts load it
+
+        self._np: Any = numpy
+        self._a, self._w, self._p = (numpy.array([c[i] for c in self._comp], dtype=float) for i in range(3))
+        self._last = (math.nan, U0)  # the last (t, speed(t)); nan equals no t
 
     @property
     def gust_variance(self) -> float:
@@ -163,6 +170,18 @@ class Wind:
         return 0.5 * sum(a * a for a in self.amp)
 
     def speed(self, t: float) -> float:
+        """:math:`U_0 + \\sum_i A_i\\cos(2\\pi f_i t + \\varphi_i)` [m/s]: the phases element by element as
+        :meth:`speed_ref` forms them (the same bits), the sum as one dot product; the last t is remembered
+        (both ships' plants ask at the same tick)."""
+        last = self._last  # one tuple, replaced whole: safe should nodes run in threads
+        if t == last[0]:  # the other ship's plant at the same tick (a memo: the same bits)
+            return last[1]
+        v = self.U0 + float(self._a @ self._np.cos(self._w * t + self._p))
+        self._last = (t, v)
+        return v
+
+    def speed_ref(self, t: float) -> float:
+        """:meth:`speed` as the per-component loop (the reference)."""
         cos = math.cos
         return self.U0 + sum(a * cos(w * t + p) for a, w, p in self._comp)
 

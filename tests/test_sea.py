@@ -161,6 +161,37 @@ def test_waves_are_seeded_from_the_scenario_seed() -> None:
     assert again.phase != fields[0].phase
 
 
+@pytest.mark.timeout(60)
+def test_nodes_share_the_realisation_and_a_fresh_one_gives_the_same_bits() -> None:
+    """The plants and sensors of one process share the wave field (its cosine memo) and the gusts
+    (shared/nodes/sea.py); each keeps its own WaveLoads. 30 s of sea-state-4 with the shares dropped before
+    every node is built (as in separate processes) has the digest of the run with them shared."""
+    from shipsync.nodes import sea
+
+    sc = load_scenario("sea-state-4").with_overrides(duration_s=30.0)
+    a, b = sea.wave_loads(sc), sea.wave_loads(sc)
+    assert a is not b and a is not None and b is not None and a.phases is b.phases
+    assert sea.wind_for(sc) is sea.wind_for(sc)
+    shared = run_scenario(sc, None, mcap=False).metrics["state_digest"]
+
+    real = sea._wave_field, sea._gusts
+
+    def fresh_field(*args):  # type: ignore[no-untyped-def]
+        return real[0].__wrapped__(*args)
+
+    def fresh_gusts(*args):  # type: ignore[no-untyped-def]
+        return real[1].__wrapped__(*args)
+
+    sea._wave_field, sea._gusts = fresh_field, fresh_gusts  # type: ignore[assignment]
+    try:
+        c, d = sea.wave_loads(sc), sea.wave_loads(sc)
+        assert c is not None and d is not None and c.phases is not d.phases
+        alone = run_scenario(sc, None, mcap=False).metrics["state_digest"]
+    finally:
+        sea._wave_field, sea._gusts = real
+    assert alone == shared
+
+
 @pytest.mark.slow
 def test_sea_state_4_runs_and_keeps_station() -> None:
     m = run_scenario(load_scenario("sea-state-4"), None, mcap=False).metrics

@@ -32,6 +32,42 @@ def test_the_naming_rule_comes_from_the_contract() -> None:
     assert [v.type for v in variables("est") if v.field == "corrected"] == ["Boolean"]
 
 
+def test_the_compiled_readers_and_writers_equal_gather_build_and_flatten() -> None:
+    """names.reader and names.writer (straight-line code, the hot path on both sides of the FMU boundary)
+    against the readable gather + build and flatten, for every key a stepped node reads or publishes, at
+    scattered positions, with stamp and seq filled in, and with optional fields left out."""
+    import random
+
+    from shipsync.fmi.names import build, flatten, gather, published, reader, writer
+    from shipsync.nodes.graph import GRAPH
+
+    keys = sorted({k for n in GRAPH if n.stepped for k in (*n.inputs, *published(n.outputs))})
+    assert {"cmd/supply", "state/main", "est", "mode"} <= set(keys)
+    rng = random.Random(7)
+    for key in keys:
+        vs = variables(key)
+        slots = rng.sample(range(3 * len(vs)), len(vs))
+        pos = {v.name: p for v, p in zip(vs, slots, strict=True)}
+        values: list[object] = [None] * (3 * len(vs))
+        for i, v in enumerate(vs):
+            values[pos[v.name]] = {"Real": 0.25 + i, "Integer": 3 + i, "Boolean": i % 2 == 1}[v.type]
+        own = [values[pos[v.name]] for v in vs]
+        msg = reader(key, pos)(values)
+        assert msg == build(key, gather(key, own)), key
+        out: list[object] = [None] * len(values)
+        writer(key, pos)(msg, out)
+        assert [out[pos[v.name]] for v in vs] == flatten(key, msg) == own, key
+        # stamp and seq given by the caller, not by variables
+        given = {v.name: p for v, p in zip(vs, slots, strict=True) if v.field not in ("stamp", "seq")}
+        rest = [x if v.field not in ("stamp", "seq") else None for v, x in zip(vs, own, strict=True)]
+        assert reader(key, given, ("seq", "stamp"))(values, 11, 2.5) == \
+            build(key, {**gather(key, rest), "seq": 11, "stamp": 2.5}), key
+        # optional fields without variables take their defaults, as build gives them
+        part = {v.name: p for v, p in zip(vs, slots, strict=True) if v.required or v.field in ("stamp", "seq")}
+        assert reader(key, part)(values) == \
+            build(key, gather(key, [x if v.name in part else None for v, x in zip(vs, own, strict=True)])), key
+
+
 def _run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*SHIPSYNC, *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
 
@@ -93,14 +129,14 @@ def test_an_exported_plant_as_plant_supply_reproduces_the_native_run(system: Pat
     assert fmu["final_error_xy_m"] == native["final_error_xy_m"]
 
 
-def _mass_damper(tmp: Path, fail_at: int = 0, drop: str = "") -> Path:
+def _mass_damper(tmp: Path, fail_at: int = 0, drop: str = "", nan_at: int = 0) -> Path:
     from pythonfmu import FmuBuilder
 
     src = (REPO / "tests" / "fmi" / "mass_damper.py").read_text()
-    src = src.replace("FAIL_AT = 0", f"FAIL_AT = {fail_at}")
+    src = src.replace("FAIL_AT = 0", f"FAIL_AT = {fail_at}").replace("NAN_AT = 0", f"NAN_AT = {nan_at}")
     if drop:  # leave one output out (state_supply.nu.*)
         src = src.replace('(("eta", self.eta), ("nu", self.nu))', '(("eta", self.eta),)')
-    name = f"mass_damper_{fail_at}_{'drop' if drop else 'full'}"
+    name = f"mass_damper_{fail_at}_{nan_at}_{'drop' if drop else 'full'}"
     script = tmp / f"{name}.py"
     script.write_text(src.replace("class MassDamper", f"class {name.title().replace('_', '')}"))
     return Path(FmuBuilder.build_FMU(script, dest=tmp / f"{name}.fmu"))
@@ -161,6 +197,50 @@ def test_a_failing_do_step_stops_the_run_cleanly_with_its_mcap_finished(tmp_path
     with open(tmp_path / "run" / "run.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
+
+
+@pytest.mark.slow
+def test_a_non_finite_fmu_output_stops_the_run_in_one_line_naming_the_variable(tmp_path: Path) -> None:
+    fmu = _mass_damper(tmp_path, nan_at=7)
+    r, _ = _sim(tmp_path / "run", f"plant-supply=fmu:{fmu}")
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert fmu.name in lines[0] and "'state_supply.eta.x' is nan at tick 7" in lines[0], lines[0]
+
+
+@pytest.mark.slow
+def test_the_exported_fmu_answers_one_call_for_all_and_one_call_per_variable_alike(system: Path) -> None:
+    """The slave's get/set: all the inputs (or outputs) of a type in value-reference order are one slice of
+    its values; any other call goes variable by variable. Both ways give the same values."""
+    code = f"""
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+p = "{system / 'plant-supply.fmu'}"
+md = read_model_description(p)
+def vrs(causality, kind):
+    return [v.valueReference for v in md.modelVariables if v.causality == causality and v.type == kind]
+f = FMU2Slave(guid=md.guid, unzipDirectory=extract(p), modelIdentifier=md.coSimulation.modelIdentifier)
+f.instantiate(); f.setupExperiment(startTime=0.0); f.enterInitializationMode(); f.exitInitializationMode()
+rin, iin, rout, iout = vrs("input", "Real"), vrs("input", "Integer"), vrs("output", "Real"), vrs("output", "Integer")
+xs = [1000.0 * (i + 1) for i in range(len(rin))]
+f.setReal(rin, xs); f.setInteger(iin, [5] * len(iin))          # one slice each
+ok = [f.getReal([vr])[0] for vr in rin] == xs                  # read back one by one
+for vr, x in zip(reversed(rin), reversed(xs)):                 # set one by one, backwards
+    f.setReal([vr], [x + 1.0])
+ok &= f.getReal(rin) == [x + 1.0 for x in xs]
+f.doStep(0.0, 0.1)
+ok &= f.getReal(rout) == [f.getReal([vr])[0] for vr in rout] and f.getInteger(iout) == [2]  # tick 1: seq 2
+ok &= f.getReal(rout[::-1]) == f.getReal(rout)[::-1]
+try:
+    f.getReal(iout)
+    ok = False
+except Exception:                                              # an Integer asked for as Real: an error
+    pass
+print(ok and len(rin) > 20 and len(rout) > 10)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip().splitlines()[-1:] == ["True"], r.stdout[-2000:] + r.stderr[-2000:]
 
 
 @pytest.mark.slow

@@ -151,11 +151,24 @@ def gather(key: str, values: Sequence[Any]) -> dict[str, Any]:
 
 
 # --- the hot path: a key's variables at fixed positions of one flat value list ----------------------
+# reader and writer are gather + build and flatten with the layout worked out once, as straight-line
+# functions compiled from the contract's own field names (tests/test_fmi.py shows them equal to those)
 
-def reader(key: str, positions: dict[str, int]) -> Callable[[Sequence[Any], dict[str, Any]], Any]:
-    """A function ``(values, extra) → message on key``, taking each variable named in ``positions``
-    (name → index into ``values``) and ``extra``'s fields on top; :func:`gather` + :func:`build`,
-    with the layout worked out once."""
+def _compiled(name: str, source: str, scope: dict[str, Any]) -> Any:
+    exec(source, scope)  # the source is made from the contract's field names and integer positions only
+    fn = scope[name]
+    fn.source = source  # what it runs, for reading and for the test
+    return fn
+
+
+def reader(key: str, positions: dict[str, int], filled: tuple[str, ...] = ()) -> Callable[..., Any]:
+    """A function ``(values, *filled) → message on key``, taking each variable named in ``positions``
+    (name → index into ``values``) and the fields ``filled`` (``stamp``, ``seq``) from its further
+    arguments; :func:`gather` + :func:`build` in one call, e.g. for ``cmd/supply`` at 0…7::
+
+        def make(values):
+            return Command(values[0], 'controller', values[1], 'supply', (values[2], values[3], values[4]), …)
+    """
     cls = MESSAGES[kind_for_suffix(key)]
     names = {f.name for f in dataclasses.fields(cls)}
     fixed: dict[str, Any] = {}
@@ -163,48 +176,61 @@ def reader(key: str, positions: dict[str, int]) -> Callable[[Sequence[Any], dict
         fixed["source"] = producer_of(key) or ""
     if "ship" in names:
         fixed["ship"] = key.partition("/")[2]
-    scalars: list[tuple[str, int, bool]] = []
+    terms: dict[str, str] = {}
     vectors: dict[str, list[int]] = {}
+    for v in variables(key):
+        p = positions.get(v.name)
+        if p is None or v.field in filled:
+            continue
+        if v.index is None:
+            terms[v.field] = f"bool(values[{p}])" if v.type == "Boolean" else f"values[{p}]"
+        else:
+            vectors.setdefault(v.field, [-1, -1, -1])[v.index] = p
+    for f, (a, b, c) in vectors.items():
+        if -1 in (a, b, c):
+            raise ValueError(f"{key}: a 3-vector needs all of its components")
+        terms[f] = f"(values[{a}], values[{b}], values[{c}])"
+    unknown = [f for f in filled if f not in names]
+    if unknown:
+        raise ValueError(f"{key}: {cls.__name__} has no field {unknown[0]!r}")
+    terms.update((f, f) for f in filled)
+    terms.update((f, repr(x)) for f, x in fixed.items())
+    # positional, in the dataclass's order (a class called with keywords builds a dict of them per call): a
+    # field before the last one given that has no variable takes its default (origin_ns)
+    fields = dataclasses.fields(cls)
+    last = max(i for i, fld in enumerate(fields) if fld.name in terms)
+    scope: dict[str, Any] = {"cls": cls}
+    given: list[str] = []
+    for fld in fields[:last + 1]:
+        if fld.name in terms:
+            given.append(terms[fld.name])
+        elif fld.default is not dataclasses.MISSING:
+            scope[f"_default_{fld.name}"] = fld.default
+            given.append(f"_default_{fld.name}")
+        elif fld.default_factory is not dataclasses.MISSING:
+            scope[f"_factory_{fld.name}"] = fld.default_factory
+            given.append(f"_factory_{fld.name}()")
+        else:
+            raise ValueError(f"{key}: no variable for {cls.__name__}.{fld.name}, which has no default")
+    args = ", ".join(("values", *filled))
+    return _compiled("make", f"def make({args}):\n    return cls({', '.join(given)})\n", scope)
+
+
+def writer(key: str, positions: dict[str, int]) -> Callable[[Any, list[Any]], None]:
+    """A function ``(message, values)`` that writes the message's variables named in ``positions`` (name →
+    index) into ``values``; :func:`flatten` in one call."""
+    lines: list[str] = []
+    vec_read: set[str] = set()
     for v in variables(key):
         p = positions.get(v.name)
         if p is None:
             continue
         if v.index is None:
-            scalars.append((v.field, p, v.type == "Boolean"))
-        else:
-            vectors.setdefault(v.field, [-1, -1, -1])[v.index] = p
-    vecs = tuple((f, a, b, c) for f, (a, b, c) in vectors.items())
-    if any(-1 in (a, b, c) for _, a, b, c in vecs):
-        raise ValueError(f"{key}: a 3-vector needs all of its components")
-
-    def make(values: Sequence[Any], extra: dict[str, Any]) -> Any:
-        kw = {f: (bool(values[p]) if boolean else values[p]) for f, p, boolean in scalars}
-        for f, a, b, c in vecs:
-            kw[f] = (values[a], values[b], values[c])
-        kw.update(fixed)
-        kw.update(extra)
-        return cls(**kw)
-
-    return make
-
-
-def writer(key: str, positions: dict[str, int]) -> Callable[[Any, list[Any]], None]:
-    """A function ``(message, values)`` that writes the message's variables named in ``positions`` (name →
-    index) into ``values``; :func:`flatten`, with the layout worked out once."""
-    scalars = tuple((v.field, p) for v in variables(key)
-                    if v.index is None and (p := positions.get(v.name)) is not None)
-    vectors: dict[str, list[tuple[int, int]]] = {}
-    for v in variables(key):
-        if v.index is not None and (p := positions.get(v.name)) is not None:
-            vectors.setdefault(v.field, []).append((v.index, p))
-    vecs = tuple((f, tuple(ip)) for f, ip in vectors.items())
-
-    def put(msg: Any, values: list[Any]) -> None:
-        for f, p in scalars:
-            values[p] = getattr(msg, f)
-        for f, ip in vecs:
-            x = getattr(msg, f)
-            for i, p in ip:
-                values[p] = x[i]
-
-    return put
+            lines.append(f"values[{p}] = msg.{v.field}")
+            continue
+        if v.field not in vec_read:
+            vec_read.add(v.field)
+            lines.append(f"_{v.field} = msg.{v.field}")
+        lines.append(f"values[{p}] = _{v.field}[{v.index}]")
+    body = "".join(f"    {line}\n" for line in lines) or "    pass\n"
+    return _compiled("put", f"def put(msg, values):\n{body}", {})

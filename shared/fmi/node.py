@@ -15,7 +15,9 @@ message is published when its ``seq`` output moves (every tick for an FMU withou
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
+import struct
 import tempfile
 import tomllib
 from collections.abc import Mapping
@@ -23,11 +25,12 @@ from pathlib import Path
 from typing import Any
 
 from shipsync.errors import UserError
-from shipsync.fmi.names import Variable, published, reader, variables
+from shipsync.fmi.names import Variable, flatten, prefix, published, reader, variables, writer
 from shipsync.nodes.registry import NodeContext
-from shipsync.wire.contract import pose_msg
+from shipsync.wire.contract import finite, pose_msg
 
 _CTYPES: dict[str, Any] = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "Boolean": ctypes.c_int}
+_CODES = {"Real": "d", "Integer": "i", "Boolean": "i"}  # the same as struct codes (native order and size)
 
 
 class FmuError(UserError):
@@ -64,10 +67,14 @@ class _Block:
     of values, made once: one fmi2Set/fmi2Get call per type and tick (each call is a C → Python round trip
     in a Python FMU)."""
 
-    def __init__(self, kind: str, refs: list[int]) -> None:
+    def __init__(self, kind: str, refs: list[int], at: int) -> None:
         self.kind, self.n = kind, len(refs)
         self.refs = (ctypes.c_uint * self.n)(*refs)
+        self.count = ctypes.c_size_t(self.n)
+        self.struct = struct.Struct(f"{self.n}{_CODES[kind]}")  # packs and unpacks vals at C speed (2× a slice)
         self.vals = (_CTYPES[kind] * self.n)()
+        self.at, self.end = at, at + self.n  # its place in the flat list of its direction
+        self.sent: list[Any] | None = None  # the values last given to the FMU (inputs)
 
 
 class FmuNode:
@@ -133,7 +140,6 @@ class FmuNode:
                     raise FmuError(f"{self.name}: output {fv.name!r} is {fv.type}, {v.name} needs {v.type}")
                 pairs.append((v, fv))
             self._out.append((key, pairs))
-        self._has_stamp = {key: any(v.field == "stamp" for v, _ in pairs) for key, pairs in self._out}
         self.publish_pose = any(o.startswith("pose/") for o in self.outputs)
         self.fmu: Any = None
         self.k = -1
@@ -180,53 +186,73 @@ class FmuNode:
             self._call(f"set {p}", lambda s=setter, v=v, x=value: s([v.valueReference], [x]))
         self._call("enterInitializationMode", self.fmu.enterInitializationMode)
         self._call("exitInitializationMode", self.fmu.exitInitializationMode)
-        dll = self.fmu.dll
-        if (md.generationTool or "").startswith("PythonFMU"):
-            # A Python FMU takes the GIL inside every call (PyGILState_Ensure), so ctypes' release of it around
-            # the call is a hand-over for nothing, ~5 µs a call: call its functions holding the GIL (the same
-            # library, loaded as a PyDLL). A native FMU keeps the usual calls, which let other threads run.
-            dll = ctypes.PyDLL(dll._name)
-        comp = self.fmu.component
-        self._comp = comp
+        # The hot calls go through a handle of their own on the FMU's library, with no argtypes: every argument
+        # is made a ctypes object of its C type once (the component, each block's arrays and count), which
+        # halves ctypes' cost of a call (~1.1 → ~0.5 µs). A Python FMU takes the GIL inside every call
+        # (PyGILState_Ensure), so ctypes' release of it around the call is a hand-over for nothing: its
+        # library is loaded as a PyDLL, called holding the GIL. A native FMU's calls let other threads run.
+        python_fmu = (md.generationTool or "").startswith("PythonFMU")
+        dll = (ctypes.PyDLL if python_fmu else ctypes.CDLL)(self.fmu.dll._name)
+        self._comp = ctypes.c_void_p(self.fmu.component)
         self._set = {t: getattr(dll, f"fmi2Set{t}") for t in ("Real", "Integer", "Boolean")}
         self._get = {t: getattr(dll, f"fmi2Get{t}") for t in ("Real", "Integer", "Boolean")}
         self._do = dll.fmi2DoStep
-        self._do.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-        for f in (*self._set.values(), *self._get.values()):
-            f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
-        # inputs: per type one block; per key its variables' (field, component, block, slot) and seq's slot
-        self._in_blocks, self._ins = self._layout(self._in)
+        for f in (self._do, *self._set.values(), *self._get.values()):
+            f.argtypes, f.restype = None, ctypes.c_int
+        # fmi2DoStep's currentCommunicationPoint, communicationStepSize and noSetFMUStatePriorToCurrentPoint
+        self._t, self._h, self._true = ctypes.c_double(0.0), ctypes.c_double(self.dt), ctypes.c_int(1)
+        # per FMI type one block of inputs and one of outputs (refs in value-reference order, the order a
+        # master usually sends: an FMU may take that call fastest), the blocks one after the other in one flat
+        # list each way: inputs written into it by a writer per key, outputs read from it by a reader per key
+        self._in_blocks, ins = self._layout(self._in)
         self._out_blocks, outs = self._layout(self._out)
-        # outputs: read into one flat list (the blocks one after the other), a reader per key over it
-        offset, base = 0, {}
-        for blk in self._out_blocks:
-            base[blk.kind], offset = offset, offset + blk.n
-        self._flat: list[Any] = [0] * offset
-        self._outs: list[tuple[str, Any, int | None]] = []  # key, its reader, the position of its seq
-        for key, slots, seq in outs:
-            pos = {v.name: base[blk.kind] + j for v, blk, j in slots}
-            self._outs.append((key, reader(key, pos), None if seq is None else base[seq[0].kind] + seq[1]))
+        self._stage: list[Any] = [0] * sum(blk.n for blk in self._in_blocks)
+        self._ins: list[tuple[str, Any, int | None]] = []  # key, its writer into the stage, the position of its seq
+        for key, pos in ins:
+            self._ins.append((key, writer(key, pos), pos.get(f"{prefix(key)}.seq")))
+        self._flat: list[Any] = [0] * sum(blk.n for blk in self._out_blocks)
+        # key, its reader, seq's position, stamp's scale, the key of its pose (state/* only)
+        self._outs: list[tuple[str, Any, int | None, float, str | None]] = []
+        for key, pos in outs:
+            seq = pos.get(f"{prefix(key)}.seq")
+            filled = tuple(f for f in ("seq", "stamp") if f"{prefix(key)}.{f}" not in pos)
+            # the reader's arguments after the values: seq when the FMU has none, stamp (k·dt) when it has none
+            pose = f"pose/{key.partition('/')[2]}" if key.startswith("state/") else None
+            self._outs.append((key, reader(key, pos, filled), seq, self.dt if "stamp" in filled else 0.0, pose))
 
     @staticmethod
     def _layout(pairs_by_key: list[tuple[str, list[tuple[Variable, Any]]]]) -> tuple[
-            list[_Block], list[tuple[str, list[tuple[Variable, _Block, int]], tuple[_Block, int] | None]]]:
-        """The blocks (one per FMI type present) and, per key, each variable's (Variable, block, slot) and
-        the slot of its ``seq`` (None: the FMU has none)."""
-        refs: dict[str, list[int]] = {"Real": [], "Integer": [], "Boolean": []}
-        where: list[tuple[str, list[tuple[Variable, str, int]]]] = []
+            list[_Block], list[tuple[str, dict[str, int]]]]:
+        """The blocks (one per FMI type present, refs ascending, placed one after the other in a flat list)
+        and, per key, each variable's position in that flat list."""
+        by_kind: dict[str, list[tuple[int, str, str]]] = {"Real": [], "Integer": [], "Boolean": []}
         for key, pairs in pairs_by_key:
-            mine = []
             for v, fv in pairs:
-                mine.append((v, v.type, len(refs[v.type])))
-                refs[v.type].append(fv.valueReference)
-            where.append((key, mine))
-        blocks = {kind: _Block(kind, r) for kind, r in refs.items() if r}
-        out = []
-        for key, mine in where:
-            slots = [(v, blocks[kind], j) for v, kind, j in mine]
-            seq = next(((blk, j) for v, blk, j in slots if v.field == "seq"), None)
-            out.append((key, slots, seq))
-        return list(blocks.values()), out
+                by_kind[v.type].append((fv.valueReference, key, v.name))
+        blocks: list[_Block] = []
+        pos: dict[str, dict[str, int]] = {key: {} for key, _ in pairs_by_key}
+        at = 0
+        for kind, entries in by_kind.items():
+            if not entries:
+                continue
+            entries.sort()
+            blocks.append(_Block(kind, [vr for vr, _, _ in entries], at))
+            for j, (_, key, name) in enumerate(entries):
+                pos[key][name] = at + j
+            at += len(entries)
+        return blocks, list(pos.items())
+
+    def _refuse_non_finite(self, k: int, out: list[tuple[str, Any]]) -> None:
+        """A NaN or infinite output in a message published at tick k: one line naming the FMU's variable (the
+        bus carries finite floats only). An FMU output no message published this tick is not looked at."""
+        for key, msg in out:
+            if key.startswith("pose/") or finite(msg):
+                continue
+            names = {v.name: fv.name for k2, pairs in self._out if k2 == key for v, fv in pairs}
+            for v, x in zip(variables(key), flatten(key, msg), strict=True):
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise FmuError(f"{self.name}: output {names.get(v.name, v.name)!r} is {x} at tick {k} "
+                                   f"({v.description.split(':')[0]}); the bus carries finite floats only")
 
     def _call(self, what: str, fn: Any) -> Any:
         try:
@@ -259,45 +285,52 @@ class FmuNode:
         if self.fmu is None:
             self._start()
         else:
-            comp = self._comp
-            for key, slots, seq in self._ins:
+            comp, stage = self._comp, self._stage
+            for key, put, seq in self._ins:
                 msg = inbox.get(key)
-                if msg is None:  # nothing published yet: seq 0 says so, the rest stays
-                    if seq is not None:
-                        seq[0].vals[seq[1]] = 0
-                    continue
-                for v, blk, j in slots:
-                    x = getattr(msg, v.field)
-                    blk.vals[j] = x if v.index is None else x[v.index]
+                if msg is not None:
+                    put(msg, stage)
+                elif seq is not None:  # nothing published yet: seq 0 says so, the rest stays
+                    stage[seq] = 0
             for blk in self._in_blocks:
-                if self._set[blk.kind](comp, blk.refs, blk.n, blk.vals) > 1:
+                now = stage[blk.at:blk.end]
+                if now == blk.sent:  # an FMU's input keeps its value: one unchanged since the last call stays
+                    continue
+                blk.struct.pack_into(blk.vals, 0, *now)
+                blk.sent = now
+                if self._set[blk.kind](comp, blk.refs, blk.count, blk.vals) > 1:
+                    blk.sent = None
                     raise FmuError(f"{self.name}: fmi2Set{blk.kind} of {', '.join(self.inputs)} at tick {k} "
                                    f"failed{self._why()}")
-            status = self._do(comp, (k - 1) * self.dt, self.dt, 1)
+            self._t.value = (k - 1) * self.dt  # (one c_double, set: cheaper than a new one per call)
+            status = self._do(comp, self._t, self._h, self._true)
             if status > 1:
                 raise FmuError(f"{self.name}: fmi2DoStep at t = {(k - 1) * self.dt:g} s (tick {k}) failed "
                                f"with status {status}{self._why()}")
         self.k = k
-        comp = self._comp
-        flat, at = self._flat, 0
+        comp, flat = self._comp, self._flat
+        ok = True
         for blk in self._out_blocks:
-            if self._get[blk.kind](comp, blk.refs, blk.n, blk.vals) > 1:
+            if self._get[blk.kind](comp, blk.refs, blk.count, blk.vals) > 1:
                 raise FmuError(f"{self.name}: fmi2Get{blk.kind} of {', '.join(self.outputs)} at tick {k} "
                                f"failed{self._why()}")
-            flat[at:at + blk.n] = blk.vals
-            at += blk.n
+            got = flat[blk.at:blk.end] = blk.struct.unpack_from(blk.vals)
+            if blk.kind == "Real":
+                ok = math.isfinite(sum(got))  # NaN and ±inf carry through a sum (as does an overflow: looked at)
         out: list[tuple[str, Any]] = []
-        for key, make, at_seq in self._outs:
+        for key, make, at_seq, stamp_dt, pose_key in self._outs:
             if at_seq is not None:
                 s = flat[at_seq]
                 if s <= 0 or s == self.last.get(key):
                     continue  # nothing new on the key this tick
                 self.last[key] = s
-                msg = make(flat, {} if self._has_stamp[key] else {"stamp": k * self.dt})
+                msg = make(flat, k * stamp_dt) if stamp_dt else make(flat)
             else:
                 s = self.seq[key] = self.seq.get(key, 0) + 1
-                msg = make(flat, {"seq": s} if self._has_stamp[key] else {"seq": s, "stamp": k * self.dt})
+                msg = make(flat, s, k * stamp_dt) if stamp_dt else make(flat, s)
             out.append((key, msg))
-            if self.publish_pose and key.startswith("state/"):
-                out.append((f"pose/{key.partition('/')[2]}", pose_msg(msg)))
+            if pose_key is not None and self.publish_pose:
+                out.append((pose_key, pose_msg(msg)))
+        if not ok:
+            self._refuse_non_finite(k, out)
         return out

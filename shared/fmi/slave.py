@@ -61,15 +61,17 @@ class NodeSlave(Fmi2Slave):
         self.modelName = cfg["model"]
         self.description = f"shipsync node {self.node_name} ({NODES[self.node_name].role}), scenario {cfg['scenario']}"
         self.sc = load_scenario(res / SCENARIO)
-        self.node = build_node(self.node_name, self.sc)  # its inputs can depend on the scenario (the law)
+        self.node = self._build()  # its inputs can depend on the scenario (the law)
         self._dt = self.sc.dt  # (not "dt": pythonfmu would make an attribute of the variable's name settable)
         self.k = -1
         self.units: dict[str, str] = {}
-        # every variable's value at its value reference: the getters and setters, and the fast get/set below
+        # every variable's value, at self.at[its value reference]: the getters and setters, and get/set below
         self.v: list[Any] = []
+        self.at: dict[int, int] = {}  # value reference → index in self.v
         self.register_variable(Integer("seed", causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
                                        description="random seed of the node's streams (the scenario's)",
                                        getter=lambda: self.v[0], setter=lambda x: self.v.__setitem__(0, x)))
+        self.at[self.vars[len(self.vars) - 1].value_reference] = 0
         self.v.append(self.sc.seed)
         for name, what in (("dt", "tick (communication step), s"), ("tick_hz", "ticks per second"),
                            ("duration_s", "the scenario's duration (the helm's plan covers it), s")):
@@ -78,29 +80,55 @@ class NodeSlave(Fmi2Slave):
                                         variability=Fmi2Variability.fixed, initial=Fmi2Initial.calculated,
                                         description=f"{what}; fixed by the scenario the FMU was exported with",
                                         getter=lambda i=i: self.v[i]))
+            self.at[self.vars[len(self.vars) - 1].value_reference] = i
             self.v.append(float(getattr(self.sc, name)))
             self.units[name] = {"dt": "s", "duration_s": "s"}.get(name, "")
+        # inputs and outputs: registered key by key, field by field (the model description's order), but kept
+        # in self.v by direction and type, each run contiguous: the master's usual call (all inputs of a type,
+        # or all outputs, in value-reference order) is then one slice of self.v (see get_real/set_real)
+        ins = [(key, v) for key in self.node.inputs for v in variables(key)]
+        outs = [(key, v) for key in published(self.node.outputs) for v in variables(key)]
+        groups = ((Fmi2Causality.input, "in", ins), (Fmi2Causality.output, "out", outs))
+        place: dict[tuple[str, str], int] = {}  # (key, variable name) → its index in self.v
+        span: dict[tuple[str, str], tuple[int, int]] = {}  # (in|out, type) → its run v[a:b]
+        for _, way, group in groups:
+            for kind in _KINDS:
+                a = len(self.v)
+                for key, v in group:
+                    if v.type == kind:
+                        place[key, v.name] = len(self.v)
+                        self.v.append(_ZERO[kind])
+                if len(self.v) > a:
+                    span[way, kind] = (a, len(self.v))
+        self.runs: dict[tuple[str, str], tuple[list[int], int, int]] = {}  # (in|out, type) → its vrs, v[a:b]
+        for causality, way, group in groups:
+            for key, v in group:
+                vr = self._add(v, causality, place[key, v.name])
+                self.runs.setdefault((way, v.type), ([], *span[way, v.type]))[0].append(vr)
         # inputs: (key, the position of its seq, the message from the values); outputs: the values from a message
-        self.ins: list[tuple[str, int, Callable[[Any, dict[str, Any]], Any]]] = []
+        self.ins: list[tuple[str, int, Callable[[Any], Any]]] = []
         self.outs: dict[str, Callable[[Any, list[Any]], None]] = {}
         for key in self.node.inputs:
-            pos = self._register(key, Fmi2Causality.input)
-            self.ins.append((key, pos[f"{prefix(key)}.seq"], reader(key, pos)))
+            p = {v.name: place[key, v.name] for v in variables(key)}
+            self.ins.append((key, p[f"{prefix(key)}.seq"], reader(key, p)))
         for key in published(self.node.outputs):
-            self.outs[key] = writer(key, self._register(key, Fmi2Causality.output))
+            self.outs[key] = writer(key, {v.name: place[key, v.name] for v in variables(key)})
         self.kinds = {t: frozenset(vr for vr, var in self.vars.items() if isinstance(var, cls))
                       for t, cls in _KINDS.items()}
         self.writable = frozenset(vr for vr, var in self.vars.items() if var.setter is not None)
+        self._in_real, self._in_integer, self._in_boolean = (self._run("in", t) for t in _KINDS)
+        self._out_real, self._out_integer, self._out_boolean = (self._run("out", t) for t in _KINDS)
 
-    def _register(self, key: str, causality: Fmi2Causality) -> dict[str, int]:
-        pos: dict[str, int] = {}
-        for v in variables(key):
-            i = pos[v.name] = len(self.v)
-            self.v.append(_ZERO[v.type])
-            self._add(v, causality, i)
-        return pos
+    def _build(self) -> Any:
+        node = build_node(self.node_name, self.sc)
+        # what no FMU variable carries (see names.published) is not made: poses, thruster and reference status
+        for flag in ("publish_pose", "publish_status"):
+            if hasattr(node, flag):
+                setattr(node, flag, False)
+        return node
 
-    def _add(self, v: Variable, causality: Fmi2Causality, i: int) -> None:
+    def _add(self, v: Variable, causality: Fmi2Causality, i: int) -> int:
+        """Registers the variable, its value at self.v[i]; returns its value reference."""
         # discrete: a value changes at communication points only, once per tick
         vals = self.v
         kw: dict[str, Any] = {"causality": causality, "description": v.description,
@@ -111,55 +139,73 @@ class NodeSlave(Fmi2Slave):
             kw["initial"] = Fmi2Initial.calculated
         var = _KINDS[v.type](v.name, **kw)
         self.register_variable(var, nested=False)
-        assert var.value_reference == i, "a value reference is the variable's place in self.v"
+        self.at[var.value_reference] = i
         if v.unit:
             self.units[v.name] = v.unit
+        return int(var.value_reference)
 
-    # --- get and set: pythonfmu calls these once per type and direction with all the references; the
-    # defaults go through a getter (a lambda) per variable with a type check each, ~4x the time
+    # --- get and set: pythonfmu calls these once per type and direction with all the references. The
+    # defaults call a getter (a lambda) and isinstance per variable; here the master's usual call, all the
+    # inputs or all the outputs of a type in value-reference order, is one slice of self.v, and any other
+    # call goes variable by variable with one type check
 
-    def _check(self, kind: str, vrs: list[int], setting: bool = False) -> None:
+    def _run(self, way: str, kind: str) -> tuple[list[int] | None, int, int]:
+        return self.runs.get((way, kind), (None, 0, 0))
+
+    def _get_each(self, kind: str, vrs: list[int]) -> list[Any]:
         if not self.kinds[kind].issuperset(vrs):
             raise TypeError(f"a value reference of {vrs} is not of type {kind}")
-        if setting and not self.writable.issuperset(vrs):
+        v, at = self.v, self.at
+        return [v[at[vr]] for vr in vrs]
+
+    def _set_each(self, kind: str, vrs: list[int], values: list[Any]) -> None:
+        if not self.kinds[kind].issuperset(vrs):
+            raise TypeError(f"a value reference of {vrs} is not of type {kind}")
+        if not self.writable.issuperset(vrs):
             raise TypeError(f"a value reference of {vrs} cannot be set")
+        v, at = self.v, self.at
+        for vr, x in zip(vrs, values, strict=True):
+            v[at[vr]] = bool(x) if kind == "Boolean" else x
 
     def get_real(self, vrs: list[int]) -> list[float]:
-        self._check("Real", vrs)
-        return list(map(self.v.__getitem__, vrs))
+        run, a, b = self._out_real
+        return self.v[a:b] if vrs == run else self._get_each("Real", vrs)
 
     def get_integer(self, vrs: list[int]) -> list[int]:
-        self._check("Integer", vrs)
-        return list(map(self.v.__getitem__, vrs))
+        run, a, b = self._out_integer
+        return self.v[a:b] if vrs == run else self._get_each("Integer", vrs)
 
     def get_boolean(self, vrs: list[int]) -> list[bool]:
-        self._check("Boolean", vrs)
-        return list(map(self.v.__getitem__, vrs))
+        run, a, b = self._out_boolean
+        return self.v[a:b] if vrs == run else self._get_each("Boolean", vrs)
 
     def set_real(self, vrs: list[int], values: list[float]) -> None:
-        self._check("Real", vrs, True)
-        v = self.v
-        for vr, x in zip(vrs, values, strict=True):
-            v[vr] = x
+        run, a, b = self._in_real
+        if vrs == run and len(values) == b - a:
+            self.v[a:b] = values
+        else:
+            self._set_each("Real", vrs, values)
 
     def set_integer(self, vrs: list[int], values: list[int]) -> None:
-        self._check("Integer", vrs, True)
-        v = self.v
-        for vr, x in zip(vrs, values, strict=True):
-            v[vr] = x
+        run, a, b = self._in_integer
+        if vrs == run and len(values) == b - a:
+            self.v[a:b] = values
+        else:
+            self._set_each("Integer", vrs, values)
 
     def set_boolean(self, vrs: list[int], values: list[bool]) -> None:
-        self._check("Boolean", vrs, True)
-        v = self.v
-        for vr, x in zip(vrs, values, strict=True):
-            v[vr] = bool(x)
+        run, a, b = self._in_boolean
+        if vrs == run and len(values) == b - a:
+            self.v[a:b] = map(bool, values)
+        else:
+            self._set_each("Boolean", vrs, values)
 
     # --- the FMI calls ---------------------------------------------------------------------------------
 
     def exit_initialization_mode(self) -> None:
         if self.v[0] != self.sc.seed:
             self.sc = self.sc.with_overrides(seed=int(self.v[0]))
-            self.node = build_node(self.node_name, self.sc)
+            self.node = self._build()
         self.k = 0
         self._publish(self.node.step(0, {}))
 
@@ -174,9 +220,16 @@ class NodeSlave(Fmi2Slave):
                      f"(tick {k}): steps must follow one another from t = 0", Fmi2Status.error)
             return False
         v = self.v
-        inbox = {key: make(v, {}) for key, seq, make in self.ins if v[seq] > 0}  # seq 0: nothing published yet
+        inbox = {}
+        for key, seq, make in self.ins:
+            if v[seq] > 0:  # seq 0: nothing published yet
+                inbox[key] = make(v)
         self.k = k
-        self._publish(self.node.step(k, inbox))
+        outs = self.outs
+        for key, msg in self.node.step(k, inbox):  # (_publish, in line: this runs every tick)
+            put = outs.get(key)
+            if put is not None:
+                put(msg, v)
         return True
 
     def _publish(self, out: list[tuple[str, Any]]) -> None:

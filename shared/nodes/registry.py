@@ -166,7 +166,9 @@ def build_node(name: str, sc: Scenario, seed: int | None = None) -> Node:
         raise
     except Exception as exc:  # the user's constructor: any failure is reported as theirs, in one line
         raise NodeError(f"{label}: construction failed: {type(exc).__name__}: {exc}") from None
-    return CheckedNode(node, spec, label)
+    # an FMU's node is shipsync's own (shipsync.fmi.node): it builds each message from the contract's own class
+    # for its key and checks the FMU's floats itself, so of the checks only the exceptions' are left here
+    return CheckedNode(node, spec, label, outputs_checked=choice.use.startswith(FMU))
 
 
 def build_nodes(sc: Scenario, seed: int | None = None) -> dict[str, Node]:
@@ -177,8 +179,9 @@ def build_nodes(sc: Scenario, seed: int | None = None) -> dict[str, Node]:
 class CheckedNode:
     """A user's node, held to the contract: its step's exceptions and every output are checked."""
 
-    def __init__(self, node: Any, spec: NodeSpec, label: str) -> None:
+    def __init__(self, node: Any, spec: NodeSpec, label: str, outputs_checked: bool = False) -> None:
         self.node, self.label = node, label
+        self.outputs_checked = outputs_checked  # the node's outputs fit the contract by construction
         if not callable(getattr(node, "step", None)):
             raise NodeError(f"{label}: has no step(k, inbox) method")
         self.service = spec.name
@@ -203,6 +206,8 @@ class CheckedNode:
             out = self.node.step(k, inbox)
         except Exception as exc:  # the user's step: reported in one line, naming the node and the tick
             raise NodeError(f"{self.label}: step({k}) raised {type(exc).__name__}: {exc}") from None
+        if self.outputs_checked:
+            return out
         if not isinstance(out, list | tuple):
             raise NodeError(f"{self.label}: step({k}) returned {type(out).__name__}, expected a list of "
                             "(key, message) pairs")

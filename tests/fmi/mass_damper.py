@@ -1,6 +1,7 @@
 """An independent vessel for the FMI tests: a linear mass–damper per DOF (m ν̇ = τ − d ν, η̇ = ν in the body
 frame, no rotation), stepped exactly for a constant τ over the step. Its names follow shipsync's rule, so
-it plugs in as plant-supply without a map; FAIL_AT > 0 makes doStep fail at that step."""
+it plugs in as plant-supply without a map; FAIL_AT > 0 makes doStep fail at that step, NAN_AT > 0 makes
+its north position NaN from that step on."""
 
 import math
 
@@ -9,6 +10,7 @@ from pythonfmu import Fmi2Causality, Fmi2Slave, Real
 M = (6.0e6, 8.0e6, 4.0e9)
 D = (1.0e5, 2.0e5, 1.0e8)
 FAIL_AT = 0
+NAN_AT = 0
 ETA0 = (-45.0, 30.0, 0.0)
 
 
@@ -39,4 +41,6 @@ class MassDamper(Fmi2Slave):
             v0 = self.nu[i]
             self.eta[i] += v_inf * step_size + (v0 - v_inf) * (1.0 - e) / a
             self.nu[i] = v_inf + (v0 - v_inf) * e
+        if NAN_AT and self.n >= NAN_AT:
+            self.eta[0] = math.nan
         return True

@@ -28,7 +28,7 @@ _STEP = """
 import ctypes, json, statistics, sys, tempfile, time
 from shipsync.config.scenario import load_scenario
 from shipsync.nodes.registry import build_node
-from shipsync.wire.contract import Command
+from shipsync.wire.contract import Command, ShipState
 chunk, chunks, bare = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 plants = json.loads(sys.argv[4])  # name -> --node choices
 tau = (1.0e4, 2.0e3, 1.0e5)
@@ -40,10 +40,13 @@ for name, choice in plants.items():
     ks[name] = 0
 dt = sc.dt
 def run(name, m):
+    # what the plant's inbox holds in a sim: tick k - 1's command and the main ship's state, new every tick
     node, k = nodes[name], ks[name]
     for _ in range(m):
         k += 1
-        node.step(k, {"cmd/supply": Command((k - 1) * dt, "controller", k, "supply", tau, tau)})
+        t = (k - 1) * dt
+        main = ShipState(t, "plant-main", k, "main", (0.1 * t, 30.0, 0.01), (0.1, 0.0, 0.0), tau, (0.0, 0.0, 0.0))
+        node.step(k, {"cmd/supply": Command(t, "controller", k, "supply", tau, tau), "state/main": main})
     ks[name] = k
 for name in nodes:
     run(name, 200)  # warm-up: caches fill

@@ -19,7 +19,7 @@ import io
 import json
 import pickle
 import types
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 from xml.etree.ElementTree import Element, SubElement
@@ -48,6 +48,48 @@ class _Pickler(pickle.Pickler):
         if recipe is not None:
             return rk4.build, recipe
         return NotImplemented
+
+
+class _Inbox(Mapping[str, Any]):
+    """The node's inbox over the input variables: a key whose ``seq`` is 0 is absent (nothing published
+    yet), and a message is made from the values when the node first asks for it in a tick (a plant without
+    the ships' interaction never reads the other ship's state). One per slave, cleared every tick, as the
+    sim's shared inbox is updated in place."""
+
+    __slots__ = ("_made", "_makers", "_v")
+
+    def __init__(self, v: list[Any], ins: list[tuple[str, int, Callable[[Any], Any]]]) -> None:
+        self._v = v
+        self._makers = {key: (seq, make) for key, seq, make in ins}
+        self._made: dict[str, Any] = {}
+
+    def clear(self) -> None:
+        self._made.clear()
+
+    def get(self, key: str, default: Any = None) -> Any:
+        msg = self._made.get(key)
+        if msg is None:
+            at = self._makers.get(key)
+            if at is None or self._v[at[0]] <= 0:
+                return default
+            msg = self._made[key] = at[1](self._v)
+        return msg
+
+    def __getitem__(self, key: str) -> Any:
+        msg = self.get(key)
+        if msg is None:
+            raise KeyError(key)
+        return msg
+
+    def __contains__(self, key: object) -> bool:
+        at = self._makers.get(key) if isinstance(key, str) else None
+        return at is not None and self._v[at[0]] > 0
+
+    def __iter__(self) -> Iterator[str]:
+        return (key for key in self._makers if key in self)
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
 
 
 class NodeSlave(Fmi2Slave):
@@ -111,6 +153,7 @@ class NodeSlave(Fmi2Slave):
         for key in self.node.inputs:
             p = {v.name: place[key, v.name] for v in variables(key)}
             self.ins.append((key, p[f"{prefix(key)}.seq"], reader(key, p)))
+        self.inbox = _Inbox(self.v, self.ins)
         for key in published(self.node.outputs):
             self.outs[key] = writer(key, {v.name: place[key, v.name] for v in variables(key)})
         self.kinds = {t: frozenset(vr for vr, var in self.vars.items() if isinstance(var, cls))
@@ -220,13 +263,10 @@ class NodeSlave(Fmi2Slave):
                      f"(tick {k}): steps must follow one another from t = 0", Fmi2Status.error)
             return False
         v = self.v
-        inbox = {}
-        for key, seq, make in self.ins:
-            if v[seq] > 0:  # seq 0: nothing published yet
-                inbox[key] = make(v)
+        self.inbox.clear()  # this tick's inputs, each message made when the node first asks for it
         self.k = k
         outs = self.outs
-        for key, msg in self.node.step(k, inbox):  # (_publish, in line: this runs every tick)
+        for key, msg in self.node.step(k, self.inbox):  # (_publish, in line: this runs every tick)
             put = outs.get(key)
             if put is not None:
                 put(msg, v)

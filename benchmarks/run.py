@@ -355,9 +355,10 @@ def render_campaign(d: dict[str, Any]) -> Section:
 def render_fmi(d: dict[str, Any]) -> Section:
     s = Section("FMI: an FMU-backed plant, and the exported system in libcosim")
     s.body += [
-        f"plant-supply stepped alone with a constant command, {d['ticks']:,} ticks after 200 of warm-up, CPU time "
-        f"of the stepping thread; the three plants alternate over {d['rounds']} rounds, each its own process "
-        "(medians):", "",
+        "plant-supply stepped alone, its inbox what a sim gives it (the command and the main ship's state, new "
+        f"every tick); the plants side by side in one process, {d['chunks']} chunks of {d['chunk_ticks']} ticks "
+        f"each in turn, in {d['rounds']} processes; CPU time of the stepping thread; medians per step, and the "
+        "median of the chunk-by-chunk ratios:", "",
     ]
     nat = d["plant_native_us_per_step"]
     s.body += table(["plant-supply", "µs per step", "× built-in"], [
@@ -366,6 +367,8 @@ def render_fmi(d: dict[str, Any]) -> Section:
          f3(d["exported_fmu_over_native"], "×")],
         ["mass–damper FMU (pythonfmu, tests/fmi), via fmpy", f3(d["plant_mass_damper_fmu_us_per_step"]),
          f3(d["mass_damper_fmu_over_native"], "×")],
+        ["floor: the same five FMI calls into a pythonfmu FMU that does nothing", f3(d["bare_pythonfmu_step_us"]),
+         f3(d["bare_pythonfmu_step_over_native"], "×")],
     ])
     for name, parts in d.get("where_it_goes_us", {}).items():
         s.body += [f"Each FMI call of the {name.replace('_', '–')} FMU alone (µs): "

@@ -1,7 +1,8 @@
 """Memory against run length: the maximum resident set of ``shipsync sim paper`` for 1 h and for 24 h of
 simulated time (MCAP written, no figure), and the resident set sampled along each run: flat when nothing
-grows with the duration (the helm's reference, the report series, the MCAP indexes and the audits are
-bounded; the file itself grows on disk, not in memory).
+grows with the duration (the helm's reference, the report series, the Foxglove timestamps' cache and the
+audits are bounded; the MCAP chunk indexes, ~250 bytes a chunk, grow by design; the file itself grows on disk,
+not in memory).
 
 Each run is its own process: ``os.wait4`` gives that child's own ``ru_maxrss``; psutil samples its RSS
 every half second. ``--quick``: 10 min and 1 h.

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any
 
 from shipsync.ship.hull import PAPER_HULL, Hull
@@ -59,6 +59,7 @@ HALF_SQRT2 = math.sqrt(0.5)
 ENU_TO_WORLD = (HALF_SQRT2, HALF_SQRT2, 0.0, 0.0)  # (x, y, z, w): NED axes in ENU, π about (1, 1, 0)/√2
 COLORS: dict[str, tuple[float, float, float]] = {"main": (80 / 255, 150 / 255, 1.0),
                                                    "supply": (1.0, 150 / 255, 40 / 255)}
+SMALL_VARINTS = 256  # the timestamps' cache of varints: the recent seconds and every sub-second part
 WATERLINE_SEGMENTS = 8  # per curved end of the hull: a coarse mesh is plenty at the panel's scale
 
 
@@ -124,7 +125,9 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
-_small_varint = cache(_varint)  # seconds of a run and the few sub-second parts of its ticks repeat
+# the few sub-second parts of the ticks repeat, and each second of a run for its ticks; bounded: an
+# unbounded cache kept every second of a run (a day's run: 86 400 entries, ~10 MiB)
+_small_varint = lru_cache(maxsize=SMALL_VARINTS)(_varint)
 _last_stamp: tuple[int, bytes] = (-1, b"")  # both ships' transforms of a tick share it
 
 

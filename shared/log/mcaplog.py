@@ -352,7 +352,11 @@ class McapSink:
         self._closed = False
         self._schemas: list[Any] = []
         self._channels: list[Any] = []
-        self._chunk_indexes: list[Any] = []
+        # the summary's chunk indexes, each packed as its record at its cut: a run of many chunks (a
+        # day's run cuts thousands) kept them as objects (~1.3 kB each, and fragmenting the heap between
+        # the chunks' megabyte buffers: ~5 kB of resident memory a chunk), ~250 bytes each this way
+        self._chunk_index_records = bytearray()
+        self._chunk_count = 0
         self._attachment_indexes: list[Any] = []
         self._metadata_indexes: list[Any] = []
         self._channel_counts: dict[int, int] = {}
@@ -497,11 +501,12 @@ class McapSink:
             self._channel_counts[cid] += n // 2
             self.message_count += n // 2
         self._write(b"".join(parts))
-        self._chunk_indexes.append(ChunkIndex(
+        self._chunk_index_records += _record(ChunkIndex(
             message_start_time=cstart, message_end_time=cend, chunk_start_offset=start,
             chunk_length=chunk_length, message_index_offsets=offsets,
             message_index_length=self._pos - index_start, compression=self._compression,
             compressed_size=len(body), uncompressed_size=len(raw)))
+        self._chunk_count += 1
         if self.start_time is None or cstart < self.start_time:
             self.start_time = cstart
         self.end_time = max(self.end_time, cend)
@@ -532,15 +537,15 @@ class McapSink:
         self._cut_chunk()
         self._write(_record(DataEnd(data_section_crc=self._crc)))
         summary_start = self._pos
-        groups: list[tuple[int, list[Any]]] = [
+        groups: list[tuple[int, list[Any] | bytearray]] = [
             (OP_SCHEMA, self._schemas), (OP_CHANNEL, self._channels),
             (0x0B, [Statistics(
                 message_count=self.message_count, schema_count=len(self._schemas),
                 channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
-                metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+                metadata_count=len(self._metadata_indexes), chunk_count=self._chunk_count,
                 message_start_time=self.start_time or 0, message_end_time=self.end_time,
                 channel_message_counts=dict(self._channel_counts))]),
-            (OP_CHUNK_INDEX, self._chunk_indexes), (0x0A, self._attachment_indexes),
+            (OP_CHUNK_INDEX, self._chunk_index_records), (0x0A, self._attachment_indexes),
             (0x0D, self._metadata_indexes),
         ]
         summary = bytearray()
@@ -548,7 +553,7 @@ class McapSink:
         for opcode, recs in groups:
             if not recs:
                 continue
-            g = b"".join(_record(r) for r in recs)
+            g = bytes(recs) if isinstance(recs, bytearray) else b"".join(_record(r) for r in recs)
             offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + len(summary),
                                          group_length=len(g)))
             summary += g

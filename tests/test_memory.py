@@ -72,3 +72,17 @@ def test_a_run_holds_no_more_memory_after_minutes_of_sim_time(tmp_path: Path,
     at_700, at_1100, chunks = _held(tmp_path, (300.0, 700.0, 1100.0))
     assert 0 < chunks < 20
     assert at_1100 - at_700 < 8 * 1024, (at_700, at_1100, chunks)
+
+
+def test_the_encoder_keeps_few_texts_however_many_fault_events_it_encodes() -> None:
+    """A fault event's detail names its seq: each one is encoded once, and the cache stays bounded."""
+    from shipsync.wire import contract
+    from shipsync.wire.contract import FaultEvent, decode, encode
+
+    contract._text.cache_clear()
+    for seq in range(1, 3 * contract.TEXT_CACHE):
+        ev = FaultEvent(0.1 * seq, "observer", seq, "est", "drop", f"seq {seq} dropped (p=0.3)")
+        assert decode("FaultEvent", encode(ev)) == ev
+    info = contract._text.cache_info()
+    assert info.misses >= 3 * contract.TEXT_CACHE - 1  # every detail went through the cache
+    assert info.currsize <= contract.TEXT_CACHE

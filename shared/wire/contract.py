@@ -18,7 +18,7 @@ import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any, ClassVar
 
 Vec3 = tuple[float, float, float]
@@ -573,12 +573,14 @@ def _int64(v: int) -> bytes:
     return _varint(v + (1 << 64) if v < 0 else v)
 
 
+TEXT_CACHE = 4096  # strings kept encoded (:func:`_text`)
 _nanos = cache(_varint)  # the sub-second part of tick stamps takes few distinct values
 
 
-@cache
+@lru_cache(maxsize=TEXT_CACHE)
 def _text(v: str) -> bytes:
-    """Length-prefixed UTF-8; cached, since sources and ship names repeat on every message."""
+    """Length-prefixed UTF-8; cached, since sources and ship names repeat on every message. Bounded: a
+    fault event's detail names its seq (each text once), and an unbounded cache kept every one of a run."""
     b = v.encode()
     return _varint(len(b)) + b
 

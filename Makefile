@@ -20,7 +20,7 @@ run: $(STAMP)
 
 # the whole suite, slow integration tests included
 test: $(STAMP)
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q --durations=25
 
 # the unit tests only (no process, no bus): under a minute
 test-fast: $(STAMP)

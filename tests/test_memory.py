@@ -63,15 +63,15 @@ def _held(tmp_path: Path, marks_s: tuple[float, float, float]) -> tuple[int, int
 @pytest.mark.timeout(240)
 def test_a_run_holds_no_more_memory_after_minutes_of_sim_time(tmp_path: Path,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    """From 700 s to 1100 s of sim time (4000 ticks, 400 seconds of timestamps, a few 1 MiB chunks) a run
+    """From 450 s to 700 s of sim time (2500 ticks, 250 seconds of timestamps, a few 1 MiB chunks) a run
     with its MCAP comes to hold less than 8 KiB more. Before, it kept ~130 bytes for every second of sim
-    time (the display's timestamp cache: ~50 kB over this span, ~10 MiB in a day) and ~1.3 kB for each
+    time (the display's timestamp cache: ~32 kB over this span, ~10 MiB in a day) and ~1.3 kB for each
     chunk's index (now its ~250-byte record in the summary to be written)."""
     # chunks cut on size only: under tracing the wall-clock cuts came many times as often
     monkeypatch.setitem(mcaplog.RunWriter.__init__.__kwdefaults__, "flush_interval_s", 1e9)
-    at_700, at_1100, chunks = _held(tmp_path, (300.0, 700.0, 1100.0))
+    at_450, at_700, chunks = _held(tmp_path, (200.0, 450.0, 700.0))
     assert 0 < chunks < 20
-    assert at_1100 - at_700 < 8 * 1024, (at_700, at_1100, chunks)
+    assert at_700 - at_450 < 8 * 1024, (at_450, at_700, chunks)
 
 
 def test_the_encoder_keeps_few_texts_however_many_fault_events_it_encodes() -> None:

@@ -14,7 +14,7 @@ CPU time and by all the CPU time spread over two cores, ``T(1) / T(2)`` with ``T
 (workers + client) / 2)``. Then the cost per task of empty tasks on 2 workers (``map`` + ``gather``, and
 the campaign's own window of ``submit`` + ``as_completed``), wall and this process's CPU per task.
 
-Prints one JSON object. ``python -m benchmarks.bench_campaign [--runs 32] [--duration 30] [--rounds 3]
+Prints one JSON object. ``python -m benchmarks.bench_campaign [--runs 32] [--duration 120] [--rounds 3]
 [--campaign smoke] [--tiny 2000]``.
 """
 
@@ -97,7 +97,9 @@ def tiny(n: int) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--runs", type=int, default=32)
-    ap.add_argument("--duration", type=float, default=30.0)
+    # 120 s runs (about 0.6 s of CPU each here): a run of 30 s had become so short (0.15 s) that the client's
+    # and scheduler's CPU per task (measured below with empty tasks) took a third of the second core
+    ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--rounds", type=int, default=3, help="pairs of (1 worker, 2 workers) campaigns")
     ap.add_argument("--campaign", help="a shipped campaign instead of the equal runs (smoke)")
     ap.add_argument("--runs-per-task", type=int)

@@ -51,11 +51,12 @@ def _writer(out: Path, hz: float, ticks: int) -> float:
     with RunWriter(out, run_id="bench", display=Display(tf_hz=hz)) as w:
         puts = [w.message_writer(f"state/{ship}", "ShipState", encoder_for("ShipState"), numbered=True)
                 for ship in ("main", "supply")]
-        tick = w.tick
+        tick, now = w.tick, time.time_ns
         c0 = time.process_time()
         for a, b in states:
-            puts[0](a)
-            puts[1](b)
+            t = now()  # the sim reads the wall clock once a tick for its messages' publish time
+            puts[0](a, t)
+            puts[1](b, t)
             tick()
         cpu = time.process_time() - c0
     return cpu / ticks * 1e6

@@ -69,10 +69,14 @@ def make_recording(path: Path, hours: float, tmp: Path) -> dict[str, Any]:
 
 
 def time_command(path: Path, out: Path) -> float:
+    out.unlink(missing_ok=True)  # view never replaces an existing file without --force: each run writes anew
     t0 = time.perf_counter()
-    subprocess.run([PY, "-m", "shipsync", "view", str(path), "--save", str(out)], cwd=ROOT, check=True,
-                   stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    p = subprocess.run([PY, "-m", "shipsync", "view", str(path), "--save", str(out)], cwd=ROOT,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise SystemExit(f"bench_view: shipsync view exited {p.returncode}: {p.stderr.strip()[-500:]}")
+    return wall
 
 
 def split(path: Path, out: Path) -> dict[str, Any]:

@@ -363,7 +363,8 @@ def startup_run(minimal: bool, work: Path) -> dict[str, Any]:
             first[0] = time.time_ns()
 
     argv = [str(Path(sys.executable).with_name("shipsync")), "up", str(PAPER), "--clock", "realtime",
-            "--duration", "1", "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out)]
+            "--duration", "1", "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out),
+            "--insecure"]  # an open peer-to-peer bus that the benchmark's subscriber can join (secured: a router)
     if minimal:
         argv += ["--no-logger", "--viewer", "none"]
     with open_session(BusOptions(run_id=run_id, listen=(f"tcp/127.0.0.1:{port}",))) as session:

@@ -132,7 +132,8 @@ def bench_logger(n: int, tmp: Path) -> dict[str, Any]:
                 p.wait()
     with mcaplog.open_recording(out / "run.mcap") as rec:
         est = next(c for c in rec.channels.values() if c.suffix == "est")
-        times = [lt for cid, _s, _d, lt, _p in rec.iter_raw() if cid == est.id]
+        # receipt times: the publish time of the sim time base (the log time is the payload's stamp)
+        times = [pt for cid, _s, _d, _lt, pt in rec.iter_raw() if cid == est.id]
         audit = (rec.audit() or {}).get("est", {})
     span = (times[-1] - times[0]) / 1e9 if len(times) > 1 else float("nan")
     return {

@@ -30,6 +30,7 @@ every service (1–4 overruns each, 10 s runs), one 0.15 s after everyone is ali
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
@@ -111,6 +112,10 @@ class Clock:
         self.reader: Reader
         self.writer: Writer
         self.went_down: set[str] = set()  # stepped services whose liveliness token was lost
+
+    def _kept(self, session: Any) -> contextlib.AbstractContextManager[Any]:
+        """The keeper on ``session`` for the run (closed after it), or nothing."""
+        return contextlib.closing(self.keeper(session)) if self.keeper is not None else contextlib.nullcontext()
 
     def _on_alive(self, service: str, up: bool) -> None:
         if not up:
@@ -211,8 +216,7 @@ class Clock:
     # -- main thread ---------------------------------------------------------------------------
     def run_lockstep(self) -> int:
         o = self.opts
-        with session_scope(self.bus, who="shipsync-clock") as session:
-            kept = self.keeper(session) if self.keeper is not None else None
+        with session_scope(self.bus, who="shipsync-clock") as session, self._kept(session):
             self.reader = Reader(session, self.bus.run_id, (ACK.format(service="*"),), handler=self._on_ack)
             self.writer = Writer(session, self.bus.run_id, block=True)
             alive = AliveWatcher(session, self.bus.run_id, on_change=self._on_alive)
@@ -236,8 +240,6 @@ class Clock:
                 alive.close()
                 with self.lock:
                     self.writer.close()
-                if kept is not None:
-                    kept.close()
 
     def _ticks(self, alive: AliveWatcher, everyone: tuple[str, ...]) -> int:
         o = self.opts
@@ -285,8 +287,7 @@ class Clock:
     def run_realtime(self, duration_s: float, speed: float) -> int:
         """Start master for a real-time run: wait for everyone, announce the epoch, stay until the end."""
         o = self.opts
-        with session_scope(self.bus, who="shipsync-clock") as session:
-            kept = self.keeper(session) if self.keeper is not None else None
+        with session_scope(self.bus, who="shipsync-clock") as session, self._kept(session):
             writer = Writer(session, self.bus.run_id)
             alive = AliveWatcher(session, self.bus.run_id)
             token = declare_alive(session, self.bus.run_id, "clock")
@@ -303,8 +304,6 @@ class Clock:
                 token.undeclare()
                 alive.close()
                 writer.close()
-                if kept is not None:
-                    kept.close()
 
 
 def default_log(line: str) -> None:
